@@ -1,0 +1,54 @@
+"""The ``posenet-euler`` command: one table of subcommands, each a module in ``commands/``."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import PosenetEulerError
+
+# name -> module under posenet_euler.commands; each module has register(subparsers).
+COMMANDS = (
+    "train", "test", "time", "lmdb", "synth", "eval", "table1", "predict", "plot_log", "poses",
+    "convert",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="posenet-euler",
+        description="Caffe-faithful PoseNet / Euler-loss camera relocalization in PyTorch.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMANDS:
+        try:
+            mod = importlib.import_module(f"{__package__}.commands.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"{__package__}.commands.{name}":
+                continue
+            raise
+        mod.register(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except PosenetEulerError as exc:
+        print(f"posenet-euler {args.command}: error: {exc}", file=sys.stderr)
+        sub = getattr(args, "_parser", None)
+        if sub is not None:
+            sub.print_usage(sys.stderr)
+        return 2
+    except FileNotFoundError as exc:
+        print(f"posenet-euler {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"posenet-euler {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,53 @@
+"""``posenet-euler time``: per-layer forward/backward times, like ``caffe time``."""
+from __future__ import annotations
+
+import numpy as np
+
+from .. import log
+from ..errors import ConfigError
+from ..net import Net
+from ..devices import select_device
+
+
+def register(sub):
+    p = sub.add_parser("time", help="benchmark a net's forward and backward passes per layer",
+                       description="Time forward and backward passes layer by layer (caffe time).")
+    p.add_argument("--model", required=True, help="net prototxt")
+    p.add_argument("--weights", help="optional .caffemodel to load first")
+    p.add_argument("--iterations", type=int, default=50, help="timed iterations (default 50)")
+    p.add_argument("--phase", default="TRAIN", choices=["TRAIN", "TEST"], help="net phase (TRAIN)")
+    p.add_argument("--batch", type=int, help="override the batch size of Input blobs")
+    p.add_argument("--gpu", help="GPU id to run on (default: CPU)")
+    p.set_defaults(func=run, _parser=p)
+
+
+def run(args) -> int:
+    if args.iterations < 1:
+        raise ConfigError("--iterations must be at least 1")
+    from ..profile import benchmark
+
+    device = select_device(args.gpu)
+    net = Net(args.model, weights=args.weights, phase=args.phase).to(device)
+    rng = np.random.default_rng(0)
+    inputs = {}
+    for name in net.inputs:
+        shape = list(net.blob_shapes[name])
+        if args.batch and shape:
+            shape[0] = args.batch
+        inputs[name] = rng.standard_normal(shape).astype(np.float32)
+    log.info("*** Benchmark begins ***")
+    log.info(f"Testing for {args.iterations} iterations.")
+    res = benchmark(net, args.iterations, inputs)
+    for i, ms in enumerate(res["per_iteration_ms"], 1):
+        log.info(f"Iteration: {i} forward-backward time: {ms:.4g} ms.")
+    log.info("Average time per layer: ")
+    width = max(len(l["name"]) for l in res["layers"])
+    for l in res["layers"]:
+        log.info(f"{l['name']:>{width}}\tforward: {l['forward_ms']:.5g} ms.")
+        log.info(f"{l['name']:>{width}}\tbackward: {l['backward_ms']:.5g} ms.")
+    log.info(f"Average Forward pass: {res['forward_ms']:.5g} ms.")
+    log.info(f"Average Backward pass: {res['backward_ms']:.5g} ms.")
+    log.info(f"Average Forward-Backward: {res['forward_backward_ms']:.5g} ms.")
+    log.info(f"Total Time: {res['forward_backward_ms'] * args.iterations:.5g} ms.")
+    log.info("*** Benchmark ends ***")
+    return 0

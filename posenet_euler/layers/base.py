@@ -1,0 +1,164 @@
+"""The layer base class and the registry of Caffe layer types.
+
+A layer is an ``nn.Module`` built from its ``LayerParameter`` and the shapes of its bottoms, the way
+Caffe's ``LayerSetUp`` + ``Reshape`` see them.  ``setup`` returns the top shapes so the net builder can
+set up the next layer without running anything; ``forward`` takes and returns tensors and must work for
+any batch size (Caffe reshapes on every forward).
+"""
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from ..errors import NetError
+
+Shape = tuple[int, ...]
+
+_REGISTRY: dict[str, type["Layer"]] = {}
+
+# Modules whose import registers the built-in layer families.
+_BUILTIN_MODULES = (
+    "input", "vision", "pooling", "neuron", "common", "normalization", "normalization_lrn", "loss",
+    "hdf5_data", "image_data", "data", "extensions",
+)
+_loaded = False
+
+
+def register(type_name: str):
+    """Class decorator: register a layer class under Caffe's exact ``type`` string."""
+
+    def deco(cls):
+        if type_name in _REGISTRY and _REGISTRY[type_name] is not cls:
+            other = _REGISTRY[type_name]
+            raise NetError(
+                f"layer type '{type_name}' is registered twice: by {other.__module__}.{other.__name__} "
+                f"and by {cls.__module__}.{cls.__name__}")
+        cls.TYPE = type_name
+        _REGISTRY[type_name] = cls
+        return cls
+
+    return deco
+
+
+def _load_builtins() -> None:
+    global _loaded
+    if _loaded:
+        return
+    _loaded = True
+    for mod in _BUILTIN_MODULES:
+        try:
+            importlib.import_module(f"{__package__}.{mod}")
+        except ModuleNotFoundError as exc:
+            # A family that is not written yet is simply absent; a broken import inside it is not.
+            if exc.name != f"{__package__}.{mod}":
+                raise
+
+
+def known_types() -> list[str]:
+    _load_builtins()
+    return sorted(_REGISTRY)
+
+
+def layer_class(type_name: str, layer_name: str = "?") -> type["Layer"]:
+    _load_builtins()
+    try:
+        return _REGISTRY[type_name]
+    except KeyError:
+        raise NetError(
+            f"layer '{layer_name}': unknown type '{type_name}'. Known types: "
+            + ", ".join(sorted(_REGISTRY))) from None
+
+
+@dataclass
+class BuildContext:
+    """What a layer may need to know about the net it is built into."""
+
+    phase: str = "TEST"                      # "TRAIN" or "TEST"
+    source: str | None = None                # prototxt path, for error messages
+    root: Path = field(default_factory=Path.cwd)  # folder relative data paths resolve against
+    generator: torch.Generator = field(default_factory=lambda: torch.Generator().manual_seed(0))
+    seed: int = 0
+    rank: int = 0                            # data sharding for multi-process training
+    world_size: int = 1
+
+    def resolve(self, path: str) -> Path:
+        """Caffe resolves data paths against the working directory; fall back to the prototxt folder."""
+        p = Path(path)
+        if p.is_absolute() or p.exists():
+            return p
+        cand = [Path(self.root) / p]
+        if self.source:
+            cand.append(Path(self.source).resolve().parent / p)
+        for c in cand:
+            if c.exists():
+                return c
+        return p
+
+
+class Layer(nn.Module):
+    """Base of every layer.
+
+    Subclasses set ``NUM_BOTTOM`` / ``NUM_TOP`` as (min, max) with ``None`` for "any number", override
+    ``setup`` (create parameters with ``add_blob``, return the top shapes) and ``forward``.
+    """
+
+    TYPE = "?"
+    NUM_BOTTOM: tuple[int, int | None] = (1, 1)
+    NUM_TOP: tuple[int, int | None] = (1, 1)
+    IS_LOSS = False          # loss layers get loss_weight 1 on their first top by default
+    IS_DATA_SOURCE = False   # produces batches by itself (Data, HDF5Data, ImageData)
+
+    def __init__(self, param, bottom_shapes: Sequence[Shape], ctx: BuildContext):
+        super().__init__()
+        self.param = param
+        self.name = param.name
+        self.ctx = ctx
+        self.phase = ctx.phase
+        self.blobs = nn.ParameterList()
+        self._check_count("bottom", len(param.bottom), self.NUM_BOTTOM)
+        self._check_count("top", len(param.top), self.NUM_TOP)
+        self.bottom_shapes = [tuple(int(d) for d in s) for s in bottom_shapes]
+        tops = self.setup(self.bottom_shapes)
+        self.top_shapes = [tuple(int(d) for d in s) for s in tops]
+        if len(self.top_shapes) != len(param.top):
+            raise self.error(f"produces {len(self.top_shapes)} tops but the prototxt names "
+                             f"{len(param.top)}")
+
+    # -- helpers for subclasses -------------------------------------------------------------
+    def error(self, msg: str) -> NetError:
+        where = f" ({self.ctx.source})" if self.ctx.source else ""
+        return NetError(f"layer '{self.name}' (type {self.TYPE}){where}: {msg}")
+
+    def _check_count(self, what: str, n: int, bounds) -> None:
+        lo, hi = bounds
+        if n < lo or (hi is not None and n > hi):
+            if hi == lo:
+                want = f"exactly {lo}"
+            elif hi is None:
+                want = f"at least {lo}"
+            else:
+                want = f"{lo} to {hi}"
+            raise self.error(f"takes {want} {what} blob(s), got {n}")
+
+    def add_blob(self, shape: Shape, filler=None, requires_grad: bool = True) -> nn.Parameter:
+        from .fillers import fill
+        t = torch.zeros(tuple(int(s) for s in shape), dtype=torch.float32)
+        if filler is not None:
+            fill(t, filler, self.ctx.generator, self)
+        p = nn.Parameter(t, requires_grad=requires_grad)
+        p.lr_mult = 1.0
+        p.decay_mult = 1.0
+        self.blobs.append(p)
+        return p
+
+    def setup(self, bottom_shapes: list[Shape]) -> list[Shape]:
+        """Create parameters and return top shapes. Default: every top has the first bottom's shape."""
+        return [bottom_shapes[0]] * len(self.param.top)
+
+    def extra_repr(self) -> str:
+        return f"name={self.name!r}, type={self.TYPE}"

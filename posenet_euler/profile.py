@@ -1,0 +1,122 @@
+"""Per-layer forward and backward times of a Net, the way ``caffe time`` reports them."""
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+
+import torch
+
+from .net import Net
+
+
+def _sync(dev: torch.device) -> None:
+    if dev.type == "cuda":
+        torch.cuda.synchronize(dev)
+
+
+def timed_forward(net: Net, inputs: dict, times: "OrderedDict[str, float]") -> None:
+    """One forward pass, layer by layer, adding each layer's seconds to ``times``."""
+    dev, dtype = net.device(), net.dtype()
+    blobs = OrderedDict()
+    loss = None
+    for idx, (name, layer) in enumerate(zip(net.layer_names, net.layers)):
+        _sync(dev)
+        t0 = time.perf_counter()
+        if idx in net._input_layers:
+            tops = [layer.value(t, inputs.get(t), dev, dtype) for t in net.top_names[name]]
+        else:
+            tops = layer(*[blobs[b] for b in net.bottom_names[name]])
+            if isinstance(tops, torch.Tensor):
+                tops = (tops,)
+            if layer.IS_DATA_SOURCE:
+                tops = [t.to(dev) for t in tops]
+        _sync(dev)
+        times[name] += time.perf_counter() - t0
+        for top, t, w in zip(net.top_names[name], tops, net._loss_weights[idx]):
+            blobs[top] = t
+            if w:
+                loss = w * t.sum() if loss is None else loss + w * t.sum()
+    net.blobs, net.loss = blobs, loss
+
+
+def layer_backward_times(net: Net, times: "OrderedDict[str, float]") -> None:
+    """Each layer's backward alone: its forward is replayed on detached bottoms, then timed grad."""
+    dev = net.device()
+    for idx in reversed(range(len(net.layers))):
+        name, layer = net.layer_names[idx], net.layers[idx]
+        if idx in net._input_layers or layer.IS_DATA_SOURCE:
+            continue
+        bottoms = [net.blobs_before[name][i].detach().requires_grad_(True)
+                   for i in range(len(net.bottom_names[name]))]
+        tops = layer(*bottoms)
+        if isinstance(tops, torch.Tensor):
+            tops = (tops,)
+        outs = [t for t in tops if t.requires_grad]
+        wrt = [b for b in bottoms] + [p for p in layer.blobs if p.requires_grad]
+        if not outs or not wrt:
+            continue
+        grads = [torch.ones_like(t) for t in outs]
+        _sync(dev)
+        t0 = time.perf_counter()
+        torch.autograd.grad(outs, wrt, grads, allow_unused=True)
+        _sync(dev)
+        times[name] += time.perf_counter() - t0
+
+
+def _capture_bottoms(net: Net, inputs: dict) -> None:
+    """Forward once, keeping every layer's bottom values (in-place tops overwrite net.blobs)."""
+    dev, dtype = net.device(), net.dtype()
+    blobs, saved = {}, {}
+    with torch.no_grad():
+        for idx, (name, layer) in enumerate(zip(net.layer_names, net.layers)):
+            saved[name] = [blobs[b] for b in net.bottom_names[name]]
+            if idx in net._input_layers:
+                tops = [layer.value(t, inputs.get(t), dev, dtype) for t in net.top_names[name]]
+            else:
+                tops = layer(*saved[name])
+                tops = (tops,) if isinstance(tops, torch.Tensor) else tops
+                if layer.IS_DATA_SOURCE:
+                    tops = [t.to(dev) for t in tops]
+            for top, t in zip(net.top_names[name], tops):
+                blobs[top] = t
+    net.blobs_before = saved
+
+
+def benchmark(net: Net, iterations: int = 10, inputs: dict | None = None, warmup: int = 1) -> dict:
+    """Caffe's ``time`` action: average per-layer forward/backward and whole-pass times in ms."""
+    inputs = inputs or {}
+    fwd = OrderedDict((n, 0.0) for n in net.layer_names)
+    bwd = OrderedDict((n, 0.0) for n in net.layer_names)
+    dev = net.device()
+    for _ in range(warmup):
+        net.forward(**inputs)
+        if net.loss is not None and net.loss.requires_grad:
+            net.loss.backward()
+    net.zero_grad(set_to_none=True)
+    iters, fwd_total, bwd_total = [], 0.0, 0.0
+    for _ in range(iterations):
+        t0 = time.perf_counter()
+        timed_forward(net, inputs, fwd)
+        t1 = time.perf_counter()
+        if net.loss is not None and net.loss.requires_grad:
+            net.loss.backward()
+        _sync(dev)
+        t2 = time.perf_counter()
+        fwd_total += t1 - t0
+        bwd_total += t2 - t1
+        iters.append(t2 - t0)
+        net.zero_grad(set_to_none=True)
+    _capture_bottoms(net, inputs)
+    for _ in range(iterations):
+        layer_backward_times(net, bwd)
+    del net.blobs_before
+    n = float(iterations)
+    return {
+        "iterations": iterations,
+        "per_iteration_ms": [1000 * t for t in iters],
+        "layers": [{"name": k, "type": net.layer_dict[k].TYPE, "forward_ms": 1000 * fwd[k] / n,
+                    "backward_ms": 1000 * bwd[k] / n} for k in net.layer_names],
+        "forward_ms": 1000 * fwd_total / n,
+        "backward_ms": 1000 * bwd_total / n,
+        "forward_backward_ms": 1000 * (fwd_total + bwd_total) / n,
+    }

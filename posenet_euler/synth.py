@@ -1,0 +1,425 @@
+"""A synthetic textured room rendered in the exact Microsoft 7-Scenes layout (nothing to download).
+
+Frames: world frame is **z-up**, metres: the room spans ``ROOM_MIN``..``ROOM_MAX`` with the floor at
+z = 0.  Camera frame is 7-Scenes/OpenCV: x right, y down, z forward (optical axis).  Each
+``frame-NNNNNN.pose.txt`` is the 4x4 camera-to-world matrix ``[R | t]`` with R's columns the camera
+axes in world coordinates and t the camera centre.  Heading is the azimuth of the optical axis,
+``atan2(f_y, f_x)`` (0 = looking along world +x, counter-clockwise positive); pitch is its elevation
+(positive up); roll turns about the optical axis.  Intrinsics are the 7-Scenes Kinect's (fx = fy =
+585, cx = 320, cy = 240 at 640x480), scaled for other sizes.
+
+Poses.  Training sequences are fast bouncing Lissajous paths (a smoothed triangle wave per
+coordinate: uniform density, no clumping at the box faces) that fill the region
+``REGION_CENTER +- REGION_HALF`` (x, y) with heading ``+-HEADING_HALF`` around +x, pitch
+``+-PITCH_HALF`` and roll ``+-ROLL_HALF``.  Camera height follows a smooth function of the floor
+position (spanning ~0.5 m) plus a small wobble, so the 4-D region a test pose must be near in
+(x, y, z, heading) is really 3-D, which 1200 frames cover densely.  Test sequences are slower,
+distinct paths inside 80 % of the same ranges, passing between the training paths.  The number of
+cycles per sequence is fixed, so ``n`` only sets how densely a sequence samples its path.  The
+optional ``spin`` sequence turns the heading through one full 360 deg (crossing +-180 deg halfway).
+
+The room (geometry and textures) is fixed; ``seed`` only drives the trajectories.  Output is
+deterministic: the same seed, sizes and generator version give byte-identical files.
+"""
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import ConfigError
+
+GENERATOR_VERSION = 1
+ROOM_MIN = np.array([-3.5, -3.5, 0.0])
+ROOM_MAX = np.array([4.0, 3.5, 3.0])
+REGION_CENTER = np.array([-1.0, 0.0, 1.3])
+REGION_HALF = np.array([1.0, 1.0])
+HEADING_HALF, PITCH_HALF, ROLL_HALF = 60.0, 15.0, 5.0      # degrees
+KINECT = dict(fx=585.0, fy=585.0, cx=320.0, cy=240.0, width=640, height=480)
+DEFAULT_FRAMES = {"train": 300, "test": 200, "spin": 360}
+_KIND_CODE = {"train": 1, "test": 2, "spin": 3}
+# Cycles per sequence of (x, y, heading, z-wobble, pitch, roll); incommensurate so each path fills
+# its box; further sequences reuse a row at a scaled rate.
+_TRAIN_CYCLES = 1.4 * np.array([[5.23, 7.41, 8.87, 1.31, 2.71, 3.37],
+                                [7.83, 5.59, 6.29, 1.77, 3.13, 2.29],
+                                [6.61, 8.53, 5.17, 1.13, 2.41, 3.79],
+                                [8.27, 6.13, 7.67, 1.53, 3.59, 2.83]])
+_TEST_CYCLES = np.array([[1.37, 1.91, 2.23, 0.61, 1.19, 0.83],
+                         [1.73, 1.29, 1.61, 0.79, 0.97, 1.43]])
+
+
+# ----------------------------------------------------------------------------- trajectories
+
+def _softtri(x, k=0.97):
+    """Triangle wave in [-1, 1] with rounded corners: near-uniform dwell across the range."""
+    return np.arcsin(k * np.sin(x)) / math.asin(k)
+
+
+def camera_height(x, y):
+    """Camera height (m) over floor position (x, y): a smooth field spanning about 0.5 m."""
+    dx, dy = x - REGION_CENTER[0], y - REGION_CENTER[1]
+    return REGION_CENTER[2] + 0.22 * np.sin(1.4 * dx + 0.5) * np.cos(1.2 * dy - 0.4)
+
+
+def pose_matrix(position, heading, pitch, roll):
+    """Camera-to-world 4x4 matrices from centres (N,3) and heading/pitch/roll (N,) in radians."""
+    heading, pitch, roll = (np.asarray(a, float) for a in (heading, pitch, roll))
+    ch, sh, cp, sp = np.cos(heading), np.sin(heading), np.cos(pitch), np.sin(pitch)
+    fwd = np.stack([ch * cp, sh * cp, sp], -1)
+    right0 = np.stack([sh, -ch, np.zeros_like(ch)], -1)   # level right vector
+    down0 = np.cross(fwd, right0)
+    cr, sr = np.cos(roll)[..., None], np.sin(roll)[..., None]
+    right, down = cr * right0 + sr * down0, -sr * right0 + cr * down0
+    T = np.zeros(heading.shape + (4, 4))
+    T[..., :3, 0], T[..., :3, 1], T[..., :3, 2] = right, down, fwd
+    T[..., :3, 3] = position
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def pose_angles(T):
+    """(heading, pitch, roll) in radians of camera-to-world matrices (inverse of pose_matrix)."""
+    T = np.asarray(T, float)
+    fwd, right = T[..., :3, 2], T[..., :3, 0]
+    heading = np.arctan2(fwd[..., 1], fwd[..., 0])
+    pitch = np.arcsin(np.clip(fwd[..., 2], -1, 1))
+    right0 = np.stack([np.sin(heading), -np.cos(heading), np.zeros_like(heading)], -1)
+    down0 = np.cross(fwd, right0)
+    roll = np.arctan2((right * down0).sum(-1), (right * right0).sum(-1))
+    return heading, pitch, roll
+
+
+def trajectory(kind: str, n: int, seed: int = 0, index: int = 0) -> np.ndarray:
+    """(n, 4, 4) camera-to-world poses of sequence ``index`` of ``kind`` ('train', 'test', 'spin')."""
+    if kind not in _KIND_CODE:
+        raise ConfigError(f"synth: unknown trajectory kind {kind!r} (train, test or spin)")
+    if n < 1 or seed < 0 or index < 0:
+        raise ConfigError(f"synth: need n >= 1, seed >= 0, index >= 0 (got {n}, {seed}, {index})")
+    rng = np.random.default_rng([seed, _KIND_CODE[kind], index])
+    t = np.arange(n) / n
+    if kind == "spin":
+        cycles, amp = np.array([0.53, 0.71, 0.0, 0.67, 1.13, 1.29]), 0.5
+    else:
+        table = _TRAIN_CYCLES if kind == "train" else _TEST_CYCLES
+        cycles = table[index % len(table)] * (1 + 0.13 * (index // len(table)))
+        amp = 1.0 if kind == "train" else 0.8
+    cycles = cycles * rng.uniform(0.95, 1.05, 6)
+    u = amp * _softtri(2 * np.pi * cycles * t[:, None] + rng.uniform(0, 2 * np.pi, 6))
+    x, y = REGION_CENTER[:2, None] + REGION_HALF[:, None] * u[:, :2].T
+    z = camera_height(x, y) + 0.04 * u[:, 3]
+    if kind == "spin":
+        heading = rng.uniform(-np.pi, np.pi) + 2 * np.pi * t
+        heading = (heading + np.pi) % (2 * np.pi) - np.pi
+    else:
+        heading = np.radians(HEADING_HALF) * u[:, 2]
+    pitch, roll = np.radians(PITCH_HALF) * u[:, 4], np.radians(ROLL_HALF) * u[:, 5]
+    return pose_matrix(np.stack([x, y, z], -1), heading, pitch, roll)
+
+
+# ----------------------------------------------------------------------------- room and textures
+
+_NOISE = np.random.default_rng(20240607).random((256, 256)).astype(np.float32)
+_NOISE_FLAT = np.pad(_NOISE, ((0, 1), (0, 1)), mode="wrap").ravel()   # 257 x 257, wrapped
+
+
+def _noise(a, b, scale, off):
+    """Smooth value noise in [0, 1] at surface coordinates (a, b) metres, features ~scale metres."""
+    u = np.asarray(a, np.float32) * np.float32(1 / scale) + np.float32(off)
+    v = np.asarray(b, np.float32) * np.float32(1 / scale) + np.float32(2.7 * off)
+    iu, iv = np.floor(u), np.floor(v)
+    fu, fv = u - iu, v - iv
+    fu, fv = fu * fu * (3 - 2 * fu), fv * fv * (3 - 2 * fv)
+    k = (iu.astype(np.int32) & 255) * 257 + (iv.astype(np.int32) & 255)
+    n = _NOISE_FLAT
+    n00, n10, n01, n11 = n[k], n[k + 257], n[k + 1], n[k + 258]
+    top = n00 + (n10 - n00) * fu
+    bot = n01 + (n11 - n01) * fu
+    return top + (bot - top) * fv
+
+
+def _pattern(kind, a, b, p):
+    if kind == "checker":
+        return ((np.floor(a / p) + np.floor(b / p)) % 2).astype(np.float32)
+    if kind == "stripes":                       # p = (period, angle in degrees)
+        c, s = math.cos(math.radians(p[1])), math.sin(math.radians(p[1]))
+        return ((a * c + b * s) / p[0] % 1.0 < 0.5).astype(np.float32)
+    if kind == "blobs":                         # p = (feature size, offset)
+        return (_noise(a, b, p[0], p[1]) > 0.55).astype(np.float32)
+    if kind == "dots":                          # p = (spacing, radius)
+        da, db = (a / p[0]) % 1.0 - 0.5, (b / p[0]) % 1.0 - 0.5
+        return ((da * da + db * db) * p[0] ** 2 < p[1] ** 2).astype(np.float32)
+    if kind == "grid":                          # p = (spacing, line width)
+        return (((a % p[0]) < p[1]) | ((b % p[0]) < p[1])).astype(np.float32)
+    raise ValueError(kind)
+
+
+class _Texture:
+    """c0/c1 mixed by a pattern, blended with a hue gradient along a (an absolute position cue),
+    modulated by value noise, with fixed coloured rectangles ("posters") pasted on top."""
+
+    def __init__(self, c0, c1, pattern, param, grad=None, noise=(0.6, 0.35, 0.0), rects=()):
+        self.c0, self.c1 = np.array(c0, np.float32) / 255, np.array(c1, np.float32) / 255
+        self.pattern, self.param, self.grad, self.noise, self.rects = pattern, param, grad, noise, rects
+
+    def __call__(self, a, b):
+        m = _pattern(self.pattern, a, b, self.param)[:, None]
+        col = self.c0 * (1 - m) + self.c1 * m
+        if self.grad is not None:
+            lo, hi, g0, g1 = self.grad
+            w = np.clip((a - lo) / (hi - lo), 0, 1)[:, None]
+            col = 0.55 * col + 0.45 * ((1 - w) * (np.array(g0, np.float32) / 255)
+                                       + w * (np.array(g1, np.float32) / 255))
+        scale, strength, off = self.noise
+        col = col * (1 - strength + strength * _noise(a, b, scale, off + 11.3))[:, None]
+        for a0, a1, b0, b1, c in self.rects:
+            inside = (a >= a0) & (a < a1) & (b >= b0) & (b < b1)
+            col[inside] = np.array(c, np.float32) / 255
+        return col
+
+
+# Walls in order -x, +x, -y, +y, -z (floor), +z (ceiling); a is the first remaining world axis
+# (x before y before z) and b the second, so walls get (a, b) = (y or x, z), floor/ceiling (x, y).
+_WALLS = [
+    _Texture((40, 60, 160), (220, 225, 240), "stripes", (0.35, 0.0), (-3.5, 3.5, (0, 0, 90), (90, 200, 255))),
+    _Texture((200, 30, 30), (250, 220, 60), "checker", 0.5, (-3.5, 3.5, (255, 60, 0), (255, 255, 120)),
+             rects=[(-2.6, -1.6, 1.2, 2.2, (20, 20, 20)), (-0.4, 0.6, 1.6, 2.4, (0, 160, 220)),
+                    (1.4, 2.8, 0.9, 1.7, (250, 250, 250)), (0.2, 0.9, 0.4, 0.9, (120, 0, 160))]),
+    _Texture((150, 20, 120), (60, 220, 210), "blobs", (0.45, 3.1), (-3.5, 4.0, (90, 0, 60), (255, 140, 220)),
+             rects=[(-1.0, 0.2, 1.4, 2.3, (255, 255, 0)), (1.6, 2.4, 0.6, 2.0, (0, 0, 0))]),
+    _Texture((20, 120, 40), (200, 250, 170), "stripes", (0.4, 45.0), (-3.5, 4.0, (0, 60, 30), (160, 255, 60)),
+             rects=[(0.5, 1.7, 1.3, 2.1, (230, 90, 0)), (-2.2, -1.4, 0.5, 1.5, (255, 255, 255))]),
+    _Texture((120, 80, 50), (210, 180, 140), "checker", 0.6, (-3.5, 4.0, (90, 40, 20), (240, 210, 160)),
+             rects=[(-1.8, 0.2, -0.7, 0.7, (150, 20, 40))]),
+    _Texture((235, 235, 225), (110, 110, 120), "grid", (1.0, 0.06), None, (1.5, 0.25, 5.0),
+             rects=[(0.5, 1.3, -0.4, 0.4, (255, 255, 200)), (-2.2, -1.4, 1.6, 2.4, (255, 255, 200))]),
+]
+# Axis-aligned boxes (min, max, texture) at different depths: parallax carries position.
+_OBJECTS = [
+    ((0.8, -1.8, 0.0), (1.2, -1.4, 3.0), _Texture((230, 120, 0), (40, 20, 0), "stripes", (0.25, 90.0))),
+    ((2.2, 0.6, 0.0), (3.0, 1.6, 1.2), _Texture((30, 60, 200), (250, 250, 250), "checker", 0.2)),
+    ((1.0, 0.2, 0.0), (1.8, 1.0, 0.75), _Texture((250, 230, 0), (60, 60, 60), "dots", (0.2, 0.06))),
+    ((2.8, -0.6, 0.0), (3.2, -0.2, 3.0), _Texture((120, 30, 170), (255, 200, 255), "stripes", (0.3, 0.0))),
+    ((-1.2, 2.2, 0.0), (-0.4, 3.0, 1.6), _Texture((0, 150, 90), (255, 255, 255), "grid", (0.25, 0.05))),
+    ((-0.6, -3.0, 0.0), (0.2, -2.4, 1.0), _Texture((210, 20, 40), (255, 240, 200), "checker", 0.25)),
+    ((1.5, -0.8, 2.3), (2.1, 0.2, 3.0), _Texture((0, 200, 230), (0, 50, 80), "stripes", (0.15, 30.0))),
+    ((3.4, -2.6, 0.0), (4.0, -1.6, 2.0), _Texture((255, 255, 255), (0, 0, 0), "blobs", (0.2, 7.7))),
+]
+# Brightness of a face by (normal axis, min/max side), the same for walls and objects: a fixed
+# "key light" so that the faces of a box differ, without shadows.
+_FACE_LIGHT = np.array([0.80, 0.95, 0.88, 0.72, 1.0, 0.85])
+_FACE_AXES = [(1, 2), (0, 2), (0, 1)]   # (a, b) world axes of a face by its normal axis
+
+
+def scene_description() -> dict:
+    """The room's geometry, for scene.json."""
+    return {"room_min": ROOM_MIN.tolist(), "room_max": ROOM_MAX.tolist(),
+            "objects": [{"min": list(lo), "max": list(hi)} for lo, hi, _ in _OBJECTS]}
+
+
+# ----------------------------------------------------------------------------- rendering
+
+def intrinsics(width: int = 640, height: int = 480) -> dict:
+    """7-Scenes Kinect intrinsics scaled to width x height."""
+    sx, sy = width / KINECT["width"], height / KINECT["height"]
+    return dict(fx=KINECT["fx"] * sx, fy=KINECT["fy"] * sy, cx=KINECT["cx"] * sx, cy=KINECT["cy"] * sy)
+
+
+_RAY_CACHE: dict = {}
+
+
+def _camera_rays(width, height, k, w, h):
+    """Camera-frame ray directions (z = 1) through the pixel centres of a w x h internal image that
+    cv2.resize(INTER_LINEAR) maps onto width x height."""
+    key = (width, height, tuple(sorted(k.items())), w, h)
+    if key not in _RAY_CACHE:
+        u = (np.arange(w) + 0.5) * (width / w) - 0.5
+        v = (np.arange(h) + 0.5) * (height / h) - 0.5
+        uu, vv = np.meshgrid((u - k["cx"]) / k["fx"], (v - k["cy"]) / k["fy"])
+        _RAY_CACHE[key] = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], -1)
+    return _RAY_CACHE[key]
+
+
+def render_frame(pose, width: int = 640, height: int = 480, k: dict | None = None,
+                 scale: float = 0.5) -> np.ndarray:
+    """Ray-cast the room from camera-to-world ``pose`` (4x4): an height x width x 3 uint8 RGB image.
+
+    Rendered at ``scale`` times the size, then upsampled bilinearly (the CNN sees far less)."""
+    pose = np.asarray(pose, float)
+    k = k or intrinsics(width, height)
+    w, h = max(1, round(width * scale)), max(1, round(height * scale))
+    rays = _camera_rays(width, height, k, w, h)
+    o = pose[:3, 3]
+    # Per-axis columns: numpy reductions over a length-3 last axis are several times slower.
+    d = [(rays @ pose[a, :3]).astype(np.float32) for a in range(3)]
+    d = [np.where(np.abs(c) < 1e-12, np.float32(1e-12), c) for c in d]
+    inv = [np.float32(1.0) / c for c in d]
+    pos = [c > 0 for c in d]
+    # Room: the camera is inside, so each ray leaves through the nearest exit plane.
+    o = [np.float32(c) for c in o]
+    t_ex = [(np.where(pos[a], np.float32(ROOM_MAX[a] - o[a]), np.float32(ROOM_MIN[a] - o[a]))
+             * inv[a]) for a in range(3)]
+    best = np.minimum(np.minimum(t_ex[0], t_ex[1]), t_ex[2])
+    axis = np.where(best == t_ex[0], 0, np.where(best == t_ex[1], 1, 2))
+    surf = axis * 2 + np.choose(axis, pos)            # wall ids 0..5 as _WALLS
+    for i, (lo, hi, _) in enumerate(_OBJECTS):
+        tn, tf = [], []
+        for a in range(3):
+            t1, t2 = np.float32(lo[a] - o[a]) * inv[a], np.float32(hi[a] - o[a]) * inv[a]
+            tn.append(np.where(pos[a], t1, t2))
+            tf.append(np.where(pos[a], t2, t1))
+        tnear = np.maximum(np.maximum(tn[0], tn[1]), tn[2])
+        tfar = np.minimum(np.minimum(tf[0], tf[1]), tf[2])
+        hit = (tnear <= tfar) & (tnear > 1e-6) & (tnear < best)
+        if hit.any():
+            tnh = tnear[hit]
+            ax = np.where(tnh == tn[0][hit], 0, np.where(tnh == tn[1][hit], 1, 2))
+            best[hit] = tnh
+            side = ~np.choose(ax, [q[hit] for q in pos])    # a ray going +axis meets the min face
+            surf[hit] = 6 + 6 * i + ax * 2 + side
+    p = [o[a] + best * d[a] for a in range(3)]
+    col = np.empty((len(best), 3), np.float32)
+    for s in np.unique(surf):
+        idx = np.nonzero(surf == s)[0]
+        ax = (s % 6) // 2
+        tex = _WALLS[s] if s < 6 else _OBJECTS[(s - 6) // 6][2]
+        ia, ib = _FACE_AXES[ax]
+        col[idx] = tex(p[ia][idx], p[ib][idx])
+    dist = best * np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+    shade = _FACE_LIGHT[surf % 6] / (1.0 + 0.05 * dist)
+    img = np.clip(col * (shade * (1.08 * 255.0)).astype(np.float32)[:, None] + 0.5, 0, 255)
+    img = img.astype(np.uint8).reshape(h, w, 3)
+    if (w, h) != (width, height):
+        img = cv2.resize(img, (width, height), interpolation=cv2.INTER_LINEAR)
+    return img
+
+
+# ----------------------------------------------------------------------------- scene writer
+
+def _pose_text(T) -> str:
+    """7-Scenes' pose.txt form: 4 rows of %.7e values, each followed by a tab."""
+    return "".join("".join(f"{v:.7e}\t" for v in row) + "\n" for row in T)
+
+
+def _as_written(T) -> np.ndarray:
+    """The pose exactly as its text reads back, so a frame is rendered from its own pose file."""
+    return np.array([[float(f"{v:.7e}") for v in row] for row in T])
+
+
+def _render_task(task):
+    path, pose, width, height, scale = task
+    img = render_frame(pose, width, height, scale=scale)
+    if not cv2.imwrite(path, img[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+        raise OSError(f"synth: could not write {path}")
+    return path
+
+
+def _worker_init():
+    cv2.setNumThreads(1)     # one frame per process: threads inside would only contend
+
+
+def _frame_counts(frames_per_sequence):
+    counts = dict(DEFAULT_FRAMES)
+    if isinstance(frames_per_sequence, int):
+        counts = {k: frames_per_sequence for k in counts}
+    elif frames_per_sequence is not None:
+        unknown = set(frames_per_sequence) - set(counts)
+        if unknown:
+            raise ConfigError(f"synth: frames_per_sequence has unknown kinds {sorted(unknown)}")
+        counts.update(frames_per_sequence)
+    if any(int(v) < 1 for v in counts.values()):
+        raise ConfigError(f"synth: frames per sequence must be >= 1 (got {counts})")
+    return {k: int(v) for k, v in counts.items()}
+
+
+def render_scene(out_dir, seed: int = 0, train_sequences: int = 4, test_sequences: int = 2,
+                 frames_per_sequence=None, width: int = 640, height: int = 480, workers: int = 2,
+                 include_spin: bool = False, spin_split: str | None = None, overwrite: bool = False,
+                 progress=None, scale: float = 0.5) -> dict:
+    """Render the synthetic room as a 7-Scenes scene folder at ``out_dir``; returns a summary.
+
+    ``frames_per_sequence``: an int for every sequence or a dict by kind (default train 300, test
+    200, spin 360).  Sequences are numbered train first, then test, then spin (seq-01, ...); the spin
+    sequence is listed in no split file unless ``spin_split`` is 'train' or 'test'.  Rendering goes
+    to ``<out_dir>.tmp-XXXX`` beside it and is renamed into place only when complete; an existing
+    ``out_dir`` is replaced only with ``overwrite=True``.  ``progress(done, total)`` is called after
+    each frame; an exception raised there (or anywhere) aborts and removes the partial render.
+    """
+    t0 = time.perf_counter()
+    out = Path(out_dir)
+    counts = _frame_counts(frames_per_sequence)
+    if spin_split not in (None, "train", "test"):
+        raise ConfigError(f"synth: spin_split must be None, 'train' or 'test' (got {spin_split!r})")
+    if train_sequences < 1 or test_sequences < 0 or width < 1 or height < 1:
+        raise ConfigError("synth: need train_sequences >= 1, test_sequences >= 0 and a positive size")
+    if out.exists() and not overwrite:
+        raise ConfigError(f"synth: {out} exists (pass overwrite=True / --overwrite to replace it)")
+    seqs = [("train", i) for i in range(train_sequences)] + [("test", i) for i in range(test_sequences)]
+    if include_spin:
+        seqs.append(("spin", 0))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=out.name + ".tmp-", dir=out.parent))
+    try:
+        tasks, meta = [], []
+        splits = {"train": [], "test": []}
+        for number, (kind, index) in enumerate(seqs, 1):
+            poses = trajectory(kind, counts[kind], seed, index)
+            seq_dir = tmp / f"seq-{number:02d}"
+            seq_dir.mkdir()
+            for f, T in enumerate(poses):
+                T = _as_written(T)
+                (seq_dir / f"frame-{f:06d}.pose.txt").write_text(_pose_text(T))
+                tasks.append((str(seq_dir / f"frame-{f:06d}.color.png"), T, width, height, scale))
+            split = kind if kind != "spin" else spin_split
+            if split:
+                splits[split].append(f"sequence{number}")
+            meta.append({"name": seq_dir.name, "kind": kind, "index": index,
+                         "frames": len(poses), "split": split})
+        for split, names in splits.items():
+            (tmp / f"{split.capitalize()}Split.txt").write_text("".join(n + "\n" for n in names))
+        total = len(tasks)
+        if workers <= 1:
+            for done, task in enumerate(tasks, 1):
+                _render_task(task)
+                if progress:
+                    progress(done, total)
+        else:
+            ctx = multiprocessing.get_context("spawn")   # fork under torch/cv2 threads can hang
+            with ctx.Pool(workers, initializer=_worker_init) as pool:
+                for done, _ in enumerate(pool.imap_unordered(_render_task, tasks, chunksize=4), 1):
+                    if progress:
+                        progress(done, total)
+        summary = {
+            "generator": "posenet_euler.synth", "version": GENERATOR_VERSION, "seed": seed,
+            "width": width, "height": height, "render_scale": scale,
+            "intrinsics": intrinsics(width, height),
+            "world_frame": "z-up, metres; floor at z=0; heading 0 looks along +x",
+            "camera_frame": "x right, y down, z forward (7-Scenes/OpenCV); pose = camera-to-world",
+            "region": {"center": REGION_CENTER.tolist(), "half_xy": REGION_HALF.tolist(),
+                       "heading_half_deg": HEADING_HALF, "pitch_half_deg": PITCH_HALF,
+                       "roll_half_deg": ROLL_HALF},
+            "room": scene_description(), "sequences": meta,
+            "train_split": splits["train"], "test_split": splits["test"],
+            "frames": total,
+        }
+        (tmp / "scene.json").write_text(json.dumps(summary, indent=2) + "\n")
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=out.name + ".old-", dir=out.parent))
+            os.replace(out, old / out.name)
+            os.replace(tmp, out)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    summary.update(out_dir=str(out), seconds=time.perf_counter() - t0,
+                   train_sequences=len(splits["train"]), test_sequences=len(splits["test"]))
+    return summary

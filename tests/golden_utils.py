@@ -1,0 +1,84 @@
+"""Run a case of ../shared/caffe_golden/{layers,nets}.h5 through our Net and compare with Caffe."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from posenet_euler import Net
+
+
+def unescape(name: str) -> str:
+    return name.replace("|", "/")
+
+
+def rel_err(a, b) -> float:
+    """max |a-b| / max(1, max |b|): the project's agreement measure with Caffe."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape:
+        if a.size == b.size:
+            a = a.reshape(b.shape)
+        else:
+            return float("inf")
+    if b.size == 0:
+        return 0.0
+    return float(np.max(np.abs(a - b)) / max(1.0, float(np.max(np.abs(b)))))
+
+
+def _attr(group, key):
+    v = group.attrs[key]
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
+def run_case(group, net_kwargs=None):
+    """Build, load params, forward, backward. Returns (net, inputs) with .grad filled."""
+    net = Net(_attr(group, "prototxt"), phase=_attr(group, "phase"), **(net_kwargs or {}))
+    layers = net.layer_dict
+    if "params" in group:
+        with torch.no_grad():
+            for lname in group["params"]:
+                layer = layers[unescape(lname)]
+                for i in group["params"][lname]:
+                    p = layer.blobs[int(i)]
+                    p.copy_(torch.from_numpy(np.asarray(group["params"][lname][i])).reshape(p.shape))
+    inputs = {unescape(k): torch.tensor(np.asarray(v), dtype=torch.float32, requires_grad=True)
+              for k, v in group["inputs"].items()}
+    net.forward(**inputs)
+    has_backward = "bottom_diff" in group or "param_diff" in group
+    if has_backward:
+        total = net.loss if net.loss is not None else None
+        if "top_diff" in group:
+            for k, d in group["top_diff"].items():
+                t = net.blobs[unescape(k)]
+                term = (t * torch.from_numpy(np.asarray(d)).reshape(t.shape)).sum()
+                total = term if total is None else total + term
+        if total is not None and total.requires_grad:
+            total.backward()
+    return net, inputs
+
+
+def compare_case(group, net_kwargs=None, tol=1e-4):
+    """Every Caffe-stored blob, input gradient and parameter gradient, as {what: rel_err}."""
+    net, inputs = run_case(group, net_kwargs)
+    errs = {}
+    for k, v in group["outputs"].items():
+        name = unescape(k)
+        if "_split_" in name and name not in net.blobs:
+            continue
+        errs[f"output {name}"] = rel_err(net.blobs[name].detach().numpy(), v)
+    for k, v in group.get("bottom_diff", {}).items():
+        g = inputs[unescape(k)].grad
+        got = np.zeros(np.shape(v)) if g is None else g.numpy()
+        errs[f"bottom_diff {unescape(k)}"] = rel_err(got, v)
+    layers = net.layer_dict
+    for lname in group.get("param_diff", {}):
+        for i, v in group["param_diff"][lname].items():
+            p = layers[unescape(lname)].blobs[int(i)]
+            got = np.zeros(np.shape(v)) if p.grad is None else p.grad.numpy()
+            errs[f"param_diff {unescape(lname)}[{i}]"] = rel_err(got, v)
+    for lname in group.get("params_after_forward", {}):
+        for i, v in group["params_after_forward"][lname].items():
+            p = layers[unescape(lname)].blobs[int(i)]
+            errs[f"params_after_forward {unescape(lname)}[{i}]"] = rel_err(p.detach().numpy(), v)
+    bad = {k: e for k, e in errs.items() if not e <= tol}
+    return errs, bad
