@@ -278,7 +278,8 @@ def upgrade_solver(solver: caffe_pb2.SolverParameter,
     try:
         name = SOLVER_TYPE_TO_STRING[solver.solver_type]
     except KeyError:
-        raise SolverError(f"{_where(source_name)}unknown solver_type {solver.solver_type}") from None
+        raise SolverError(f"{_where(source_name)}unknown solver_type "
+                          f"{solver.solver_type}") from None
     solver.type = name
     solver.ClearField("solver_type")
     return solver

@@ -143,7 +143,9 @@ class SigmoidCrossEntropyLossLayer(_Loss):
                              f"{bottom_shapes[0]}, '{self.param.bottom[1]}' is {bottom_shapes[1]}")
         lp = self.param.loss_param
         self.ignore = int(lp.ignore_label) if lp.HasField("ignore_label") else None
-        self.mode = normalization_mode(lp)
+        # Unlike SoftmaxWithLoss, Caffe keeps this loss's historical default: divide by the batch.
+        self.mode = (normalization_mode(lp) if lp.HasField("normalization") or lp.HasField("normalize")
+                     else _BATCH_SIZE)
         return [()]
 
     def forward(self, x, target):

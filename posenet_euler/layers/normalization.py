@@ -99,7 +99,7 @@ class _ScaleBias(Layer):
             return ax, s
         return _scale_shape(self, x, axis, num_axes, self.WHAT)
 
-    def _apply(self, x, operand, op):
+    def _combine(self, x, operand, op):
         if operand.dim() == 0:
             return op(x, operand)
         return op(x, _broadcast(operand, self.axis, x.dim()))
@@ -127,9 +127,9 @@ class ScaleLayer(_ScaleBias):
 
     def forward(self, x, *scale):
         s = self.blobs[0] if self.scale_blob else scale[0]
-        y = self._apply(x, s, torch.mul)
+        y = self._combine(x, s, torch.mul)
         if self.bias_term:
-            y = self._apply(y, self.blobs[len(self.blobs) - 1], torch.add)
+            y = self._combine(y, self.blobs[len(self.blobs) - 1], torch.add)
         return y
 
 
@@ -149,4 +149,4 @@ class BiasLayer(_ScaleBias):
         return [bottom_shapes[0]]
 
     def forward(self, x, *bias):
-        return self._apply(x, self.blobs[0] if self.bias_blob else bias[0], torch.add)
+        return self._combine(x, self.blobs[0] if self.bias_blob else bias[0], torch.add)

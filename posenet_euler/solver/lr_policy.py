@@ -61,7 +61,9 @@ def learning_rate(param, it: int, current_step: int) -> tuple[float, int, str | 
             msg = f"MultiStep Status: Iteration {it}, step = {current_step}"
         rate = base * gamma ** current_step
     elif policy == "poly":
-        rate = base * (1.0 - it / float(param.max_iter)) ** float(param.power)
+        # np.power: past max_iter Caffe's pow() gives NaN, Python's ** a complex number.
+        rate = base * float(np.power(np.float64(1.0 - it / float(param.max_iter)),
+                                     float(param.power)))
     elif policy == "sigmoid":
         rate = base * (1.0 / (1.0 + math.exp(-gamma * (it - float(param.stepsize)))))
     else:

@@ -1,0 +1,66 @@
+"""``posenet-euler lmdb SCENE|PATH``: a scene folder → train/test LMDBs, mean image, manifest."""
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+from ..data import lmdb_writer, scenes
+
+HELP = "build the train/test LMDBs and the mean image of a 7-Scenes or Cambridge scene"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scene", metavar="SCENE|PATH",
+                   help="a scene name (looked up in <data>/7scenes/ and <data>/cambridge/) or a folder")
+    p.add_argument("--data", default=None,
+                   help="data folder (default: $POSENET_EULER_DATA or ./data)")
+    p.add_argument("--out", default=None, help="output folder (default: <data>/lmdb/<scene>)")
+    p.add_argument("--resize", default="455x256",
+                   help="WIDTHxHEIGHT (PoseNet: 455x256), the shorter side (256), or none")
+    p.add_argument("--encoded", choices=("png", "jpg"), default=None,
+                   help="store encoded images (Datum.encoded) instead of raw pixels")
+    p.add_argument("--workers", type=int, default=None,
+                   help="decode/resize processes (default: all cores; 1: no pool)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the training-order shuffle")
+    p.add_argument("--layout", default="euler", choices=("euler", "quaternion", "posenet7"),
+                   help="label layout in float_data: euler = x y z yaw pitch roll (degrees), "
+                        "quaternion/posenet7 = x y z w p q r (PoseNet's)")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("lmdb", help=HELP, description=HELP)
+    add_arguments(p)
+    p.set_defaults(func=run, _parser=p)
+
+
+def run(args) -> int:
+    scene = scenes.load_scene(args.scene, args.data)
+    out = Path(args.out) if args.out else scenes.data_root(args.data) / "lmdb" / scene.name
+    opts = lmdb_writer.BuildOptions(layout=args.layout, resize=args.resize, encoded=args.encoded,
+                                    workers=args.workers, seed=args.seed,
+                                    progress=not args.quiet)
+    command = getattr(args, "_command", None) or "posenet-euler lmdb " + " ".join(
+        shlex.quote(a) for a in sys.argv[1:] if a != "lmdb")
+    m = lmdb_writer.build_scene(scene, out, opts, command=command)
+    counts = ", ".join(f"{k} {v['count']}" for k, v in m["splits"].items())
+    print(f"wrote {out} ({counts} frames, {m['resize']}, labels {m['label_layout']})")
+    return 0
+
+
+def main(argv=None, prog: str = "scene_to_lmdb.py") -> int:
+    """Entry point of converters/scene_to_lmdb.py: same options, same implementation."""
+    from ..errors import PosenetEulerError
+
+    p = argparse.ArgumentParser(prog=prog, description=HELP)
+    add_arguments(p)
+    args = p.parse_args(argv)
+    args._command = " ".join(shlex.quote(a) for a in [prog] + list(sys.argv[1:] if argv is None
+                                                                   else argv))
+    try:
+        return run(args)
+    except PosenetEulerError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,127 @@
+"""``posenet-euler train``: train or finetune from a solver prototxt, like ``caffe train``.
+
+Flags are Caffe's (``--solver``, ``--weights``, ``--snapshot``, ``--gpu``, ``--sigint_effect``,
+``--sighup_effect``, ``--level``, ``--stage``; the single-dash spellings work too), plus
+``--iterations`` to override max_iter and ``--progress_seconds`` for a progress line between the
+display lines of long runs.
+"""
+from __future__ import annotations
+
+import time
+
+from .. import log
+from ..errors import ConfigError
+
+SIGNAL_EFFECTS = ("stop", "snapshot", "none")
+
+
+def _flag(p, name, **kw):
+    p.add_argument(f"--{name}", f"-{name}", dest=name, **kw)
+
+
+def register(sub):
+    p = sub.add_parser(
+        "train", help="train or finetune a model from a solver prototxt (caffe train)",
+        description="Train or finetune a model (caffe train). Snapshots are Caffe's "
+                    "<prefix>_iter_<N>.caffemodel / .solverstate (or .h5) plus a .resume.json "
+                    "that makes a resumed run continue exactly.")
+    _flag(p, "solver", required=True, help="the solver definition prototxt")
+    _flag(p, "weights", help="pretrained weights to finetune from, separated by ','; "
+                             "cannot be given together with --snapshot")
+    _flag(p, "snapshot", help="a .solverstate (or .solverstate.h5) to resume training from")
+    _flag(p, "gpu", help="GPU device id ('0'); several ids or 'all' need multi-process training, "
+                         "not yet supported. Default: the solver's solver_mode/device_id when CUDA "
+                         "is available, else the CPU")
+    _flag(p, "iterations", type=int, help="override the solver's max_iter")
+    _flag(p, "sigint_effect", default="stop", choices=SIGNAL_EFFECTS,
+          help="action on SIGINT (and SIGTERM): stop (after the snapshot that "
+               "snapshot_after_train asks for), snapshot, or none (default stop)")
+    _flag(p, "sighup_effect", default="snapshot", choices=SIGNAL_EFFECTS,
+          help="action on SIGHUP (default snapshot, then continue)")
+    _flag(p, "level", type=int, default=0, help="net state level (default 0)")
+    _flag(p, "stage", default="", help="net state stages, separated by ','")
+    _flag(p, "progress_seconds", type=float, default=60.0,
+          help="log a progress line (iteration, loss, lr, speed, time left) at most this often "
+               "between display lines; 0 turns it off (default 60)")
+    p.set_defaults(func=run, _parser=p)
+    return p
+
+
+def _device_flag(args, param) -> str | None:
+    """Caffe: with no --gpu, solver_mode GPU (Caffe's default) picks device_id."""
+    import torch
+    from ..devices import parse_gpus
+    flag = args.gpu
+    if (flag is None or flag == "") and param.solver_mode == param.GPU \
+            and torch.cuda.is_available():
+        flag = str(param.device_id)
+    gpus = parse_gpus(flag)
+    if len(gpus) > 1:
+        raise ConfigError(f"--gpu {args.gpu}: training on several GPUs "
+                          f"({', '.join(map(str, gpus))}) needs one process per GPU "
+                          "(torch.distributed), which is not yet supported here; give one id, "
+                          f"e.g. --gpu {gpus[0]}")
+    return flag
+
+
+class Progress:
+    """A log line at most every ``seconds`` of wall time, after an iteration."""
+
+    def __init__(self, seconds: float, max_iter: int):
+        self.seconds, self.max_iter = seconds, max_iter
+        self.t0 = self.last = time.perf_counter()
+        self.iter0 = None
+
+    def __call__(self, solver) -> None:
+        now = time.perf_counter()
+        if self.iter0 is None:
+            self.iter0, self.t0 = solver.iter - 1, now
+        if self.seconds <= 0 or now - self.last < self.seconds:
+            return
+        self.last = now
+        done = solver.iter - self.iter0
+        speed = done / max(now - self.t0, 1e-9)
+        left = max(self.max_iter - solver.iter, 0) / speed if speed > 0 else float("inf")
+        pct = 100.0 * solver.iter / self.max_iter if self.max_iter else 100.0
+        eta = time.strftime("%H:%M:%S", time.gmtime(left)) if left != float("inf") else "?"
+        log.info(f"Progress: iteration {solver.iter}/{self.max_iter} ({pct:.1f}%), loss = "
+                 f"{log.fmt(solver.smoothed_loss)}, lr = {log.fmt(solver.learning_rate)}, "
+                 f"{speed:.3g} iter/s, about {eta} left")
+
+
+def run(args) -> int:
+    from ..devices import select_device
+    from ..solver import SignalHandler, solver_class
+    from ..solver.nets import read_param
+
+    if args.snapshot and args.weights:
+        raise ConfigError("give a snapshot to resume training or weights to finetune, but not "
+                          "both (--snapshot and --weights)")
+    import os
+    if not os.path.isfile(args.solver):
+        raise ConfigError(f"--solver {args.solver}: no such file")
+    param, source = read_param(args.solver)
+    param.train_state.level = args.level
+    for s in args.stage.split(","):   # Caffe adds the empty stage too; it matches no rule
+        param.train_state.stage.append(s)
+    if args.snapshot:
+        param.ClearField("weights")
+    elif args.weights:
+        param.ClearField("weights")
+        param.weights.append(args.weights)
+    if args.iterations is not None:
+        if args.iterations < 0:
+            raise ConfigError(f"--iterations must be >= 0, got {args.iterations}")
+        param.max_iter = args.iterations
+    device = select_device(_device_flag(args, param))
+    with SignalHandler(args.sigint_effect, args.sighup_effect) as handler:
+        solver = solver_class(param.type)(param, device=device, source=source)
+        solver.set_action_function(handler.requested_action)
+        solver.callbacks.append(Progress(args.progress_seconds, param.max_iter))
+        if args.snapshot:
+            log.info(f"Resuming from {args.snapshot}")
+            solver.restore(args.snapshot)
+        log.info("Starting Optimization")
+        solver.solve()
+    log.info("Optimization Done.")
+    return 0

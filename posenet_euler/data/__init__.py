@@ -1,0 +1,7 @@
+"""Scene folders, their LMDBs and what the Data layer needs to read them back.
+
+``scenes`` reads 7-Scenes and Cambridge Landmarks folders into frames (image + pose), ``labels`` turns a
+pose into the float vector stored in ``Datum.float_data``, ``lmdb_writer`` builds the LMDBs and the mean
+image, ``lmdb_reader`` reads Datums back, ``transform`` is Caffe's DataTransformer and ``prefetch`` the
+background batch queue of the Data layer.
+"""

@@ -1,0 +1,271 @@
+"""Readers of the two dataset layouts the paper trains on: 7-Scenes and Cambridge Landmarks.
+
+A scene becomes a :class:`Scene` holding, per split, a list of :class:`Frame` (image path, the name
+relative to the scene folder, position and quaternion, and the ``file:line`` the pose came from).
+Nothing here decodes images; the LMDB writer does that in its worker processes.
+"""
+from __future__ import annotations
+
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import geometry
+from ..errors import DataError
+
+SEVEN_SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs", "synthetic")
+CAMBRIDGE = ("KingsCollege", "OldHospital", "ShopFacade", "StMarysChurch", "GreatCourt", "Street")
+
+SEVEN_SCENES_LAYOUT = """\
+  <scene>/TrainSplit.txt       lines 'sequence1', 'sequence2', ...
+  <scene>/TestSplit.txt
+  <scene>/seq-01/frame-000000.color.png   (640x480)
+  <scene>/seq-01/frame-000000.pose.txt    (4x4 camera-to-world matrix, metres)"""
+CAMBRIDGE_LAYOUT = """\
+  <scene>/dataset_train.txt    3 header lines, then 'seqN/frameNNNNN.png X Y Z W P Q R'
+  <scene>/dataset_test.txt
+  <scene>/seqN/frameNNNNN.png"""
+SEVEN_SCENES_SOURCE = ("the Microsoft Research 7-Scenes dataset page (RGB-D Dataset 7-Scenes, "
+                       "Microsoft Research); unzip each scene and its seq-NN.zip files")
+CAMBRIDGE_SOURCE = ("the University of Cambridge, Cambridge Landmarks (PoseNet) dataset page "
+                    "(Machine Intelligence Lab, relocalisation datasets)")
+
+SPLITS = ("train", "test")
+_SEQ_RE = re.compile(r"^sequence\s*(\d+)$", re.IGNORECASE)
+_FRAME_RE = re.compile(r"^frame-(\d+)\.color\.png$")
+# Same loose tolerance as geometry's dataset checks: the files hold 7-8 significant digits.
+_ROT_TOL = 1e-3
+
+
+@dataclass(frozen=True)
+class Frame:
+    image: Path                 # absolute path of the colour image
+    name: str                   # path relative to the scene folder, '/'-separated
+    position: np.ndarray        # (3,) metres
+    quat: np.ndarray            # (4,) w x y z; Cambridge: as given in the file
+    source: str                 # "file:line" of the pose, for messages
+
+
+@dataclass
+class Scene:
+    name: str
+    kind: str                   # "7scenes" or "cambridge"
+    root: Path
+    frames: dict[str, list[Frame]] = field(default_factory=dict)
+    split_files: dict[str, Path] = field(default_factory=dict)
+
+    def split(self, name: str) -> list[Frame]:
+        return self.frames[name]
+
+
+# -- locating a scene ---------------------------------------------------------------------------
+
+def data_root(override: str | os.PathLike | None = None) -> Path:
+    """The data folder: ``override``, else env ``POSENET_EULER_DATA``, else ``./data``."""
+    if override:
+        return Path(override)
+    env = os.environ.get("POSENET_EULER_DATA")
+    return Path(env) if env else Path("data")
+
+
+def detect_kind(folder: Path) -> str | None:
+    if (folder / "TrainSplit.txt").is_file() or (folder / "TestSplit.txt").is_file():
+        return "7scenes"
+    if (folder / "dataset_train.txt").is_file() or (folder / "dataset_test.txt").is_file():
+        return "cambridge"
+    return None
+
+
+def _missing_message(name: str, looked: list[Path]) -> str:
+    where = "\n".join(f"  {p}" for p in looked)
+    parts = [f"scene '{name}' not found; looked in:\n{where}"]
+    seven = name in SEVEN_SCENES or name not in CAMBRIDGE
+    cam = name in CAMBRIDGE or name not in SEVEN_SCENES
+    if seven:
+        parts.append(f"7-Scenes layout expected under <data>/7scenes/:\n{SEVEN_SCENES_LAYOUT}")
+        if name == "synthetic":
+            parts.append("the synthetic scene is rendered by `posenet-euler synth`")
+        else:
+            parts.append(f"7-Scenes is published on {SEVEN_SCENES_SOURCE}")
+    if cam:
+        parts.append(f"Cambridge layout expected under <data>/cambridge/:\n{CAMBRIDGE_LAYOUT}")
+        parts.append(f"Cambridge Landmarks is published on {CAMBRIDGE_SOURCE}")
+    parts.append("(set the data folder with --data or the environment variable POSENET_EULER_DATA)")
+    return "\n".join(parts)
+
+
+def locate_scene(name_or_path: str | os.PathLike, data: str | os.PathLike | None = None
+                 ) -> tuple[str, str, Path]:
+    """(scene name, kind, folder) for a scene name or a folder path."""
+    text = str(name_or_path)
+    p = Path(text)
+    looked: list[Path] = []
+    if p.is_dir():
+        kind = detect_kind(p)
+        if kind is None:
+            raise DataError(
+                f"{p}: neither a 7-Scenes folder (no TrainSplit.txt/TestSplit.txt) nor a Cambridge "
+                f"folder (no dataset_train.txt/dataset_test.txt). Expected one of:\n"
+                f"{SEVEN_SCENES_LAYOUT}\n{CAMBRIDGE_LAYOUT}")
+        return p.resolve().name, kind, p
+    looked.append(p)
+    root = data_root(data)
+    for kind, sub in (("7scenes", "7scenes"), ("cambridge", "cambridge")):
+        cand = root / sub / text
+        looked.append(cand)
+        if cand.is_dir():
+            found = detect_kind(cand)
+            if found is None:
+                raise DataError(
+                    f"{cand}: scene folder without its split files. Expected:\n"
+                    + (SEVEN_SCENES_LAYOUT if kind == "7scenes" else CAMBRIDGE_LAYOUT))
+            return text, found, cand
+    raise DataError(_missing_message(p.name or text, looked))
+
+
+def load_scene(name_or_path: str | os.PathLike, data: str | os.PathLike | None = None,
+               splits=SPLITS) -> Scene:
+    name, kind, folder = locate_scene(name_or_path, data)
+    reader = read_7scenes if kind == "7scenes" else read_cambridge
+    scene = reader(folder, splits=splits)
+    scene.name = name
+    return scene
+
+
+# -- 7-Scenes -----------------------------------------------------------------------------------
+
+def read_pose_matrix(path: Path) -> np.ndarray:
+    """A frame-*.pose.txt as a (4, 4) float64 matrix; DataError names the file and line."""
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise DataError(f"{path}: pose file missing") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataError(f"{path}: cannot read pose file ({exc})") from None
+    rows, lines = [], []
+    for lineno, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        toks = line.split()
+        if len(toks) != 4:
+            raise DataError(f"{path}:{lineno}: expected 4 numbers per row of the 4x4 pose matrix, "
+                            f"got {len(toks)}: '{line.strip()}'")
+        try:
+            vals = [float(t) for t in toks]
+        except ValueError:
+            raise DataError(f"{path}:{lineno}: not a number in '{line.strip()}'") from None
+        if not all(math.isfinite(v) for v in vals):
+            raise DataError(f"{path}:{lineno}: non-finite value (NaN or inf) in the pose matrix: "
+                            f"'{line.strip()}'")
+        rows.append(vals)
+        lines.append(lineno)
+    if len(rows) != 4:
+        raise DataError(f"{path}: expected a 4x4 pose matrix, got {len(rows)} rows")
+    T = np.array(rows, dtype=np.float64)
+    if np.max(np.abs(T[3] - [0.0, 0.0, 0.0, 1.0])) > _ROT_TOL:
+        raise DataError(f"{path}:{lines[3]}: last row of the pose matrix must be 0 0 0 1, got "
+                        f"{' '.join(f'{v:g}' for v in T[3])}")
+    if not geometry.is_rotation_matrix(T[:3, :3], _ROT_TOL):
+        det = float(np.linalg.det(T[:3, :3]))
+        raise DataError(f"{path}:{lines[0]}-{lines[2]}: the 3x3 block is not a rotation matrix "
+                        f"(det {det:.6g}, orthonormal within {_ROT_TOL:g} required)")
+    return T
+
+
+def _read_split_7scenes(folder: Path, split_file: Path) -> list[tuple[int, Path, int]]:
+    """(sequence number, folder, line number) for each line of TrainSplit.txt / TestSplit.txt."""
+    try:
+        text = split_file.read_text()
+    except FileNotFoundError:
+        raise DataError(f"{split_file}: split file missing. Expected:\n{SEVEN_SCENES_LAYOUT}") from None
+    out = []
+    for lineno, line in enumerate(text.splitlines(), 1):
+        s = line.strip()
+        if not s:
+            continue
+        m = _SEQ_RE.match(s)
+        if not m:
+            raise DataError(f"{split_file}:{lineno}: expected a line like 'sequence1', got '{s}'")
+        n = int(m.group(1))
+        seq = folder / f"seq-{n:02d}"
+        if not seq.is_dir():
+            raise DataError(f"{split_file}:{lineno}: names {s} but the folder {seq} does not exist")
+        out.append((n, seq, lineno))
+    if not out:
+        raise DataError(f"{split_file}: no sequences listed")
+    return out
+
+
+def read_7scenes(folder: str | os.PathLike, splits=SPLITS) -> Scene:
+    folder = Path(folder)
+    scene = Scene(name=folder.resolve().name, kind="7scenes", root=folder)
+    files = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
+    for split in splits:
+        split_file = folder / files[split]
+        frames: list[Frame] = []
+        for _, seq, lineno in _read_split_7scenes(folder, split_file):
+            found = []
+            for entry in os.scandir(seq):
+                m = _FRAME_RE.match(entry.name)
+                if m:
+                    found.append((int(m.group(1)), entry.name))
+            if not found:
+                raise DataError(f"{split_file}:{lineno}: {seq} holds no frame-NNNNNN.color.png images")
+            for _, fname in sorted(found):
+                image = seq / fname
+                pose_path = seq / fname.replace(".color.png", ".pose.txt")
+                T = read_pose_matrix(pose_path)
+                pos, quat = geometry.pose_from_7scenes(T)
+                frames.append(Frame(image=image, name=f"{seq.name}/{fname}", position=pos,
+                                    quat=quat, source=str(pose_path)))
+        scene.frames[split] = frames
+        scene.split_files[split] = split_file
+    return scene
+
+
+# -- Cambridge Landmarks ------------------------------------------------------------------------
+
+def read_cambridge(folder: str | os.PathLike, splits=SPLITS) -> Scene:
+    folder = Path(folder)
+    scene = Scene(name=folder.resolve().name, kind="cambridge", root=folder)
+    for split in splits:
+        split_file = folder / f"dataset_{split}.txt"
+        try:
+            text = split_file.read_text()
+        except FileNotFoundError:
+            raise DataError(f"{split_file}: split file missing. Expected:\n{CAMBRIDGE_LAYOUT}") from None
+        frames: list[Frame] = []
+        for lineno, line in enumerate(text.splitlines(), 1):
+            if lineno <= 3:          # the 3 header lines, skipped as PoseNet's script does
+                continue
+            s = line.strip()
+            if not s:
+                continue
+            toks = s.split()
+            where = f"{split_file}:{lineno}"
+            if len(toks) != 8:
+                raise DataError(f"{where}: expected 'image X Y Z W P Q R' (8 fields), got "
+                                f"{len(toks)}: '{s}'")
+            try:
+                vals = [float(t) for t in toks[1:]]
+            except ValueError:
+                raise DataError(f"{where}: not a number in '{s}'") from None
+            if not all(math.isfinite(v) for v in vals):
+                raise DataError(f"{where}: non-finite value (NaN or inf) in the pose: '{s}'")
+            q = np.array(vals[3:], dtype=np.float64)
+            if np.linalg.norm(q) < 1e-6:
+                raise DataError(f"{where}: zero quaternion '{' '.join(toks[4:])}'")
+            image = folder / toks[0]
+            if not image.is_file():
+                raise DataError(f"{where}: image {image} not found")
+            frames.append(Frame(image=image, name=toks[0], position=np.array(vals[:3]), quat=q,
+                                source=where))
+        if not frames:
+            raise DataError(f"{split_file}: no frames listed after the 3 header lines")
+        scene.frames[split] = frames
+        scene.split_files[split] = split_file
+    return scene

@@ -1,0 +1,346 @@
+"""The solver loop, shared by every solver type: Caffe's ``Solver`` (solver.cpp).
+
+``Solver(path_or_text_or_SolverParameter, device=None)`` builds the train net and the test nets,
+then ``step(n)`` / ``solve()`` run Caffe's loop: clear the diffs, test when due, accumulate
+``iter_size`` forward/backward passes, smooth the loss over ``average_loss`` iterations, log in
+Caffe's form every ``display`` iterations, ``apply_update()`` (the solver type's job), count the
+iteration, then snapshot / stop as due or as a signal asked.  A non-finite loss raises SolverError
+before its update, so the weights and the snapshots already written stay good.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from google.protobuf import text_format
+
+from .. import log
+from ..caffe import caffe_pb2
+from ..caffe.io import read_solverstate, write_solverstate, array_to_blob, blob_to_array
+from ..errors import SolverError
+from . import nets as _nets
+from . import snapshot as _snap
+from .signals import SolverAction
+
+
+class Solver:
+    """The loop and the snapshots; subclasses implement :meth:`apply_update`."""
+
+    TYPE = "?"
+    HISTORY_COPIES = 1   # AdaDelta and Adam keep a second history, after the first, as Caffe
+
+    def __init__(self, solver, *, device=None, source=None):
+        param, source = _nets.read_param(solver, source)
+        self.param, self.source = param, source
+        log.info("Initializing solver from parameters: \n" + text_format.MessageToString(param))
+        if param.type and self.TYPE != "?" and param.type != self.TYPE:
+            log.warning(f"solver type '{param.type}' in the parameters, building a {self.TYPE} "
+                        f"solver as asked")
+        if param.average_loss < 1:
+            raise SolverError(f"average_loss should be >= 1, got {param.average_loss}")
+        if param.iter_size < 1:
+            raise SolverError(f"iter_size should be >= 1, got {param.iter_size}")
+        self.check_param()
+        self.prefix = _nets.snapshot_prefix(param, source)
+        if param.snapshot > 0:
+            _nets.check_prefix_writable(self.prefix, source)
+        seed = int(param.random_seed)
+        if seed < 0:
+            seed = int.from_bytes(os.urandom(4), "little")
+        self.seed = seed
+        torch.manual_seed(seed)
+        np.random.seed(seed % 2 ** 32)
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        root = Path(source).resolve().parent if source else Path.cwd()
+        self.net = _nets.train_net(param, source, seed, root, log.info).to(self.device)
+        self.test_nets = [n.to(self.device) for n in _nets.test_nets(param, source, seed, root,
+                                                                     log.info)]
+        for t in self.test_nets:
+            _nets.share_trained_layers(t, self.net)
+        for spec in param.weights:
+            self.load_weights(spec)
+        log.info("Solver scaffolding done.")
+        self.iter = 0
+        self.current_step = 0
+        self.losses: list[float] = []
+        self.smoothed_loss = 0.0
+        self.learning_rate = 0.0
+        self.test_scores: list[list[float]] = [[] for _ in self.test_nets]
+        self.requested_early_exit = False
+        self.last_snapshot: str | None = None
+        self.callbacks: list = []      # called as f(solver) after every iteration
+        self._action_function = None
+        self._iterations_last = 0
+        self._forwards = [0] * (1 + len(self.test_nets))   # per net, for exact resume
+        self.params = self.net.learnable_params()
+        self.history = [torch.zeros_like(p.detach()) for _ in range(self.HISTORY_COPIES)
+                        for p in self.params]
+        self.pre_solve()
+
+    # -- hooks for the solver types ---------------------------------------------------------------
+    def check_param(self) -> None:
+        """Checks a solver type makes on its parameters (Caffe's constructor CHECKs)."""
+
+    def pre_solve(self) -> None:
+        """Anything a solver type sets up after the nets and the history exist."""
+
+    def apply_update(self) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    # -- pycaffe-shaped API -----------------------------------------------------------------------
+    def set_action_function(self, func) -> None:
+        """``func()`` returns a SolverAction; asked after each iteration and each test batch."""
+        self._action_function = func
+
+    def requested_action(self) -> SolverAction:
+        return self._action_function() if self._action_function else SolverAction.NONE
+
+    def load_weights(self, spec: str) -> None:
+        """Caffe's LoadNetWeights: comma-separated caffemodels into the train and test nets."""
+        for w in str(spec).split(","):
+            log.info(f"Finetuning from {w}")
+            path = _nets.resolve(w, self.source, "weights file")
+            self.net.copy_from(path)
+            for t in self.test_nets:
+                t.copy_from(path)
+
+    def step(self, iters: int) -> None:
+        p = self.param
+        start_iter, stop_iter = self.iter, self.iter + int(iters)
+        self.losses, self.smoothed_loss, self.learning_rate = [], 0.0, 0.0
+        self._timer = time.perf_counter()
+        while self.iter < stop_iter:
+            self._clear_diffs()
+            if (p.test_interval and self.iter % p.test_interval == 0
+                    and (self.iter > 0 or p.test_initialization)):
+                self.test_all()
+                if self.requested_early_exit:
+                    break
+            display = bool(p.display) and self.iter % p.display == 0
+            loss = np.float32(0.0)
+            for _ in range(p.iter_size):
+                loss += np.float32(self._forward_backward())
+            loss = float(loss / np.float32(p.iter_size))
+            self._update_smoothed_loss(loss, start_iter, p.average_loss)
+            if display:
+                self._display()
+            self.apply_update()
+            self.iter += 1
+            request = self.requested_action()
+            if (p.snapshot and self.iter % p.snapshot == 0) or request is SolverAction.SNAPSHOT:
+                self.snapshot()
+            for cb in self.callbacks:
+                cb(self)
+            if request is SolverAction.STOP:
+                self.requested_early_exit = True
+                break
+
+    def solve(self, resume_file=None) -> None:
+        p = self.param
+        log.info(f"Solving {self.net.name}")
+        log.info(f"Learning Rate Policy: {p.lr_policy}")
+        self.requested_early_exit = False
+        if resume_file:
+            log.info(f"Restoring previous solver status from {resume_file}")
+            self.restore(resume_file)
+        start_iter = self.iter
+        self.step(p.max_iter - self.iter)
+        if p.snapshot_after_train and (not p.snapshot or self.iter % p.snapshot != 0):
+            self.snapshot()
+        if self.requested_early_exit:
+            log.info("Optimization stopped early.")
+            return
+        if p.display and self.iter % p.display == 0:
+            with torch.no_grad():
+                self.net.forward()
+            self._forwards[0] += 1
+            loss = float(self.net.loss) if self.net.loss is not None else 0.0
+            self._update_smoothed_loss(loss, start_iter, p.average_loss)
+            log.info(f"Iteration {self.iter}, loss = {log.fmt(self.smoothed_loss)}")
+        if p.test_interval and self.iter % p.test_interval == 0:
+            self.test_all()
+        log.info("Optimization Done.")
+
+    # -- one iteration ----------------------------------------------------------------------------
+    def _clear_diffs(self) -> None:
+        for q in self.params:
+            q.grad = None
+
+    def _forward_backward(self) -> float:
+        self.net.forward()
+        self._forwards[0] += 1
+        loss = self.net.loss
+        if loss is None:
+            return 0.0
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            self._non_finite(value)
+        if loss.requires_grad:
+            loss.backward()
+        return value
+
+    def _non_finite(self, value: float) -> None:
+        bad = []
+        for name in self.net.outputs:
+            t = self.net.blobs[name]
+            if not bool(torch.isfinite(t.detach()).all()):
+                bad.append(f"'{name}' = {log.fmt(float(t.detach().float().flatten()[0]))}")
+        kept = (f"the last snapshot, {self.last_snapshot}, is untouched" if self.last_snapshot
+                else "no snapshot was written in this run")
+        raise SolverError(f"Iteration {self.iter}: the loss is {value} (loss blob "
+                          f"{', '.join(bad) or '?'}); training stopped before this update, "
+                          f"{kept}")
+
+    def _update_smoothed_loss(self, loss: float, start_iter: int, average_loss: int) -> None:
+        if len(self.losses) < average_loss:
+            self.losses.append(loss)
+            n = len(self.losses)
+            self.smoothed_loss = (self.smoothed_loss * (n - 1) + loss) / n
+        else:
+            idx = (self.iter - start_iter) % average_loss
+            self.smoothed_loss += (loss - self.losses[idx]) / average_loss
+            self.losses[idx] = loss
+
+    def _display(self) -> None:
+        now = time.perf_counter()
+        lapse = now - self._timer
+        per_s = (self.iter - self._iterations_last) / (lapse if lapse else 1.0)
+        log.info(f"Iteration {self.iter} ({log.fmt(per_s)} iter/s, {log.fmt(lapse)}s/"
+                 f"{self.param.display} iters), loss = {log.fmt(self.smoothed_loss)}")
+        self._timer, self._iterations_last = now, self.iter
+        self._log_outputs(self.net, [self.net.blobs[o].detach() for o in self.net.outputs],
+                          "Train")
+
+    @staticmethod
+    def _log_outputs(net, values, kind: str) -> None:
+        weights = {name: w for name, (_, w) in net.loss_outputs().items()}
+        idx = 0
+        for name, v in zip(net.outputs, values):
+            w = weights.get(name, 0.0)
+            for x in np.asarray(v.cpu() if torch.is_tensor(v) else v, np.float32).ravel():
+                extra = f" (* {log.fmt(w)} = {log.fmt(np.float32(w) * x)} loss)" if w else ""
+                log.info(f"    {kind} net output #{idx}: {name} = {log.fmt(x)}{extra}")
+                idx += 1
+
+    # -- testing ----------------------------------------------------------------------------------
+    def test_all(self) -> None:
+        for i in range(len(self.test_nets)):
+            if self.requested_early_exit:
+                break
+            self.test(i)
+
+    def test(self, test_net_id: int = 0) -> list[float]:
+        log.info(f"Iteration {self.iter}, Testing net (#{test_net_id})")
+        net = self.test_nets[test_net_id]
+        _nets.share_trained_layers(net, self.net)
+        n_iter = self.param.test_iter[test_net_id]
+        scores, loss = None, np.float32(0.0)
+        for _ in range(n_iter):
+            request = self.requested_action()
+            while request is not SolverAction.NONE:
+                if request is SolverAction.SNAPSHOT:
+                    self.snapshot()
+                elif request is SolverAction.STOP:
+                    self.requested_early_exit = True
+                request = self.requested_action()
+            if self.requested_early_exit:
+                break
+            with torch.no_grad():
+                outs = net.forward()
+            self._forwards[1 + test_net_id] += 1
+            if self.param.test_compute_loss and net.loss is not None:
+                loss += np.float32(float(net.loss))
+            flat = [np.asarray(t.detach().cpu(), np.float32).ravel() for t in outs.values()]
+            if scores is None:
+                scores = [f.copy() for f in flat]
+            else:
+                for s, f in zip(scores, flat):
+                    s += f
+        if self.requested_early_exit:
+            log.info("Test interrupted.")
+            return []
+        if self.param.test_compute_loss:
+            log.info(f"Test loss: {log.fmt(loss / np.float32(n_iter))}")
+        means = [s / np.float32(n_iter) for s in (scores or [])]
+        self._log_outputs(net, means, "Test")
+        self.test_scores[test_net_id] = [float(x) for m in means for x in m]
+        return self.test_scores[test_net_id]
+
+    # -- snapshots --------------------------------------------------------------------------------
+    def snapshot(self) -> str:
+        """Write the model, our resume file, then the solver state; returns the state's path."""
+        fmt = self.param.snapshot_format
+        if self.param.snapshot_diff:
+            log.warning("snapshot_diff is not supported: the snapshot holds the weights only")
+        if fmt == caffe_pb2.SolverParameter.HDF5:
+            model = _snap.snapshot_filename(self.prefix, self.iter, ".caffemodel.h5")
+            log.info(f"Snapshotting to HDF5 file {model}")
+            self.net.save(model, fmt="h5")
+        else:
+            model = _snap.snapshot_filename(self.prefix, self.iter, ".caffemodel")
+            log.info(f"Snapshotting to binary proto file {model}")
+            self.net.save(model, fmt="binary")
+        state = caffe_pb2.SolverState(iter=self.iter, learned_net=model,
+                                      current_step=self.current_step)
+        for h in self.history:
+            state.history.append(array_to_blob(h.detach().cpu().numpy()))
+        h5 = fmt == caffe_pb2.SolverParameter.HDF5
+        path = _snap.snapshot_filename(self.prefix, self.iter,
+                                       ".solverstate.h5" if h5 else ".solverstate")
+        # The resume file first: a solverstate on disk then always has its companion.
+        _snap.write_resume(_snap.resume_path(path), {
+            "iter": self.iter, "forwards": list(self._forwards),
+            "rng": _snap.capture_rng([self.net, *self.test_nets])})
+        kind = "HDF5 file" if h5 else "binary proto file"
+        log.info(f"Snapshotting solver state to {kind} {path}")
+        write_solverstate(path, state, format="h5" if h5 else "binary")
+        self.last_snapshot = path
+        return path
+
+    def restore(self, state_file) -> None:
+        """Caffe's Restore (binary or ``.h5`` by suffix), then our resume file if there is one."""
+        state_file = str(state_file)
+        state = read_solverstate(state_file)
+        self.iter = int(state.iter)
+        if state.learned_net:
+            model = _snap.resolve_near(state.learned_net, state_file, "learned_net")
+            self.net.copy_from(model)
+        self.current_step = int(state.current_step)
+        if len(state.history) != len(self.history):
+            raise SolverError(
+                f"{state_file}: incorrect length of history blobs: the file has "
+                f"{len(state.history)}, a {self.TYPE} solver keeps {len(self.history)} for this net "
+                f"({len(self.params)} learnable parameters x {self.HISTORY_COPIES})")
+        log.info(f"{self.TYPE}Solver: restoring history")
+        with torch.no_grad():
+            for i, (h, blob) in enumerate(zip(self.history, state.history)):
+                a = blob_to_array(blob, name=f"{state_file}: history {i}")
+                if a.size != h.numel():
+                    raise SolverError(f"{state_file}: history blob {i} has {a.size} values, the "
+                                      f"parameter it belongs to has shape {tuple(h.shape)}")
+                h.copy_(torch.from_numpy(a.reshape(tuple(h.shape))))
+        info = _snap.read_resume(_snap.resume_path(state_file))
+        if info is None:
+            log.info("No resume file next to the solver state: data layers start from their "
+                     "first batch, as Caffe does")
+            return
+        if int(info.get("iter", -1)) != self.iter:
+            raise SolverError(f"{_snap.resume_path(state_file)} is for iteration {info.get('iter')}"
+                              f" but {state_file} for {self.iter}")
+        forwards = [int(n) for n in info.get("forwards", [])]
+        nets = [self.net, *self.test_nets]
+        for i, (net, n) in enumerate(zip(nets, forwards)):
+            _snap.skip_batches(net, n - self._forwards[i])
+            self._forwards[i] = max(self._forwards[i], n)
+        if "rng" in info:
+            _snap.restore_rng(nets, info["rng"])
+
+    def skip_batches(self, n: int, net_id: int = 0) -> None:
+        """Advance the data layers of the train net (``net_id`` 0) or test net ``net_id - 1``."""
+        nets = [self.net, *self.test_nets]
+        _snap.skip_batches(nets[net_id], n)
+        self._forwards[net_id] += int(n)
