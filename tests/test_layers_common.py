@@ -419,3 +419,16 @@ def test_forward_errors_name_the_layer():
                    'layer { name: "sm" type: "SoftmaxWithLoss" bottom: "x" bottom: "l" top: "y" }')
     with pytest.raises(NetError, match=r"layer 'sm'.*label 4 is out of range for 4 classes"):
         net.forward(x=torch.zeros(2, 4), l=torch.tensor([0.0, 4.0]))
+
+
+def test_default_fillers_and_blob_shapes():
+    net = make_net({"x": (2, 3, 2)}, 'layer { name: "p" type: "PReLU" bottom: "x" top: "a" }\n'
+                   'layer { name: "q" type: "PReLU" bottom: "x" top: "b" prelu_param { channel_shared: true } }\n'
+                   'layer { name: "s" type: "Scale" bottom: "x" top: "c" scale_param { bias_term: true } }\n'
+                   'layer { name: "bn" type: "BatchNorm" bottom: "x" top: "d" }')
+    p = net.params
+    assert p["p"][0].tolist() == [0.25] * 3 and p["q"][0].shape == ()
+    assert p["s"][0].tolist() == [1.0] * 3 and p["s"][1].tolist() == [0.0] * 3
+    assert [tuple(b.shape) for b in p["bn"]] == [(3,), (3,), (1,)]
+    x = torch.tensor([[[-2.0, 1.0]] * 3] * 2)
+    assert net.forward(x=x)["b"][0, 0].tolist() == [-0.5, 1.0]

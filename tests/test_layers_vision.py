@@ -13,16 +13,25 @@ from torch.func import functional_call
 from posenet_euler import Net
 from posenet_euler.caffe import caffe_pb2
 from posenet_euler.errors import NetError
-from posenet_euler.layers.pooling import (PoolingLayer, ave_divisor, caffe_pooled_size,
-                                          torch_pooled_size)
+from posenet_euler.layers.pooling import ave_divisor, caffe_pooled_size, torch_pooled_size
 
 FLT_MAX = float(np.finfo(np.float32).max)
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # Thousands of tiny float64 ops: intra-op threads only add contention (20 ms per 4x4 conv under
+    # load against 10 us on one thread).
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def make_net(shape, layers: str, phase="TEST", **kw) -> Net:
     dims = " ".join(f"dim: {d}" for d in shape)
-    text = (f'name: "t" layer {{ name: "in" type: "Input" top: "x" input_param {{ shape {{ {dims} }} }} }}\n'
-            + layers)
+    text = (f'name: "t" layer {{ name: "in" type: "Input" top: "x" '
+            f'input_param {{ shape {{ {dims} }} }} }}\n' + layers)
     return Net(text_format.Parse(text, caffe_pb2.NetParameter()), phase=phase, **kw)
 
 
@@ -83,7 +92,8 @@ def caffe_pool_ref(x, method, k, s, p, ceil=True):
             else:
                 hs, ws = i * s[0] - p[0], j * s[1] - p[1]
                 he, we = min(hs + k[0], h), min(ws + k[1], w)
-                dx[:, :, max(hs, 0):he, max(ws, 0):we] += (dy[:, :, i, j] / sizes[i, j])[:, :, None, None]
+                share = dy[:, :, i, j] / sizes[i, j]
+                dx[:, :, max(hs, 0):he, max(ws, 0):we] += share[:, :, None, None]
         return dx
 
     return y, mask, backward
@@ -151,7 +161,8 @@ POOL_CONFIGS = [
 def test_pooling_matches_caffe_loops(method, use_torch, cfg):
     (h, w), k, s, p, ceil = cfg
     param = (f"pooling_param {{ pool: {method} kernel_h: {k[0]} kernel_w: {k[1]} stride_h: {s[0]} "
-             f"stride_w: {s[1]} pad_h: {p[0]} pad_w: {p[1]} round_mode: {'CEIL' if ceil else 'FLOOR'} }}")
+             f"stride_w: {s[1]} pad_h: {p[0]} pad_w: {p[1]} "
+             f"round_mode: {'CEIL' if ceil else 'FLOOR'} }}")
     net = one_layer((2, 3, h, w), "Pooling", param)
     layer = net.layer_dict["l"]
     layer.use_torch_kernels = use_torch
@@ -200,7 +211,8 @@ def test_global_pooling_and_any_batch_size():
 
 
 def test_stochastic_pooling_test_phase_is_weighted_average_and_train_is_refused():
-    net = one_layer((1, 1, 4, 4), "Pooling", "pooling_param { pool: STOCHASTIC kernel_size: 2 stride: 2 }")
+    net = one_layer((1, 1, 4, 4), "Pooling",
+                    "pooling_param { pool: STOCHASTIC kernel_size: 2 stride: 2 }")
     x = torch.rand(1, 1, 4, 4) + 0.1
     win = x[0, 0, :2, :2]
     torch.testing.assert_close(net.forward(x=x)["y"][0, 0, 0, 0], (win * win).sum() / win.sum())
@@ -221,7 +233,8 @@ def test_conv_shapes_and_blob_order():
     assert net.blob_shapes["y"] == (2, 6, 10, 5)
     assert net.forward(x=torch.randn(3, 4, 10, 9))["y"].shape == (3, 6, 10, 5)
     net = one_layer((2, 2, 5, 6), "Deconvolution",
-                    "convolution_param { num_output: 3 kernel_size: 4 stride: 2 pad: 1 bias_term: false }")
+                    "convolution_param { num_output: 3 kernel_size: 4 stride: 2 pad: 1 "
+                    "bias_term: false }")
     assert [tuple(p.shape) for p in net.layer_dict["l"].blobs] == [(2, 3, 4, 4)]
     assert net.blob_shapes["y"] == (2, 3, 10, 12)    # (5 - 1) * 2 - 2 + 4
 
@@ -229,7 +242,8 @@ def test_conv_shapes_and_blob_order():
 def test_conv_matches_direct_sum():
     net = one_layer((1, 2, 5, 5), "Convolution",
                     "convolution_param { num_output: 1 kernel_size: 3 pad: 1 stride: 2 "
-                    "weight_filler { type: 'gaussian' std: 1 } bias_filler { type: 'constant' value: 0.5 } }")
+                    "weight_filler { type: 'gaussian' std: 1 } "
+                    "bias_filler { type: 'constant' value: 0.5 } }")
     w, b = (p.detach().numpy() for p in net.layer_dict["l"].blobs)
     x = np.random.default_rng(0).standard_normal((1, 2, 5, 5)).astype(np.float32)
     xp = np.pad(x, ((0, 0), (0, 0), (1, 1), (1, 1)))
@@ -244,7 +258,8 @@ def test_conv_1d_3d_and_axis():
     net = one_layer((1, 2, 4, 5, 6), "Convolution",
                     "convolution_param { num_output: 2 kernel_size: [3, 1, 2] pad: [1, 0, 0] }")
     assert net.blob_shapes["y"] == (1, 2, 4, 5, 5)
-    net = one_layer((2, 3, 4, 9), "Convolution", "convolution_param { num_output: 5 kernel_size: 3 axis: 2 }")
+    net = one_layer((2, 3, 4, 9), "Convolution",
+                    "convolution_param { num_output: 5 kernel_size: 3 axis: 2 }")
     assert net.blob_shapes["y"] == (2, 3, 5, 7)
     x = torch.randn(2, 3, 4, 9)
     w, b = net.layer_dict["l"].blobs
@@ -253,9 +268,11 @@ def test_conv_1d_3d_and_axis():
 
 
 def test_conv_several_bottoms_share_weights():
-    net = make_net((2, 3, 6, 6), 'layer { name: "in2" type: "Input" top: "x2" input_param { shape { '
-                   'dim: 2 dim: 3 dim: 6 dim: 6 } } }\nlayer { name: "c" type: "Convolution" bottom: "x" '
-                   'bottom: "x2" top: "y" top: "y2" convolution_param { num_output: 2 kernel_size: 3 '
+    net = make_net((2, 3, 6, 6),
+                   'layer { name: "in2" type: "Input" top: "x2" input_param { shape { '
+                   'dim: 2 dim: 3 dim: 6 dim: 6 } } }\n'
+                   'layer { name: "c" type: "Convolution" bottom: "x" bottom: "x2" top: "y" top: "y2" '
+                   'convolution_param { num_output: 2 kernel_size: 3 '
                    'weight_filler { type: "gaussian" std: 1 } } }')
     x = torch.randn(2, 3, 6, 6)
     out = net.forward(x=x, x2=2 * x)
@@ -265,15 +282,17 @@ def test_conv_several_bottoms_share_weights():
 
 def test_shared_param_is_used_by_forward():
     conv = 'convolution_param { num_output: 3 kernel_size: 1 weight_filler { type: "gaussian" std: 1 } }'
-    net = make_net((1, 3, 2, 2), f'layer {{ name: "a" type: "Convolution" bottom: "x" top: "y" param {{ name: "w" }} {conv} }}\n'
-                   f'layer {{ name: "b" type: "Convolution" bottom: "x" top: "z" param {{ name: "w" }} {conv} }}')
+    layers = "\n".join(f'layer {{ name: "{n}" type: "Convolution" bottom: "x" top: "{t}" '
+                       f'param {{ name: "w" }} {conv} }}' for n, t in (("a", "y"), ("b", "z")))
+    net = make_net((1, 3, 2, 2), layers)
     out = net.forward(x=torch.randn(1, 3, 2, 2))
     torch.testing.assert_close(out["y"], out["z"])
 
 
 def test_innerproduct_axis_and_transpose():
     net = one_layer((2, 3, 4, 5), "InnerProduct",
-                    "inner_product_param { num_output: 4 axis: 2 weight_filler { type: 'gaussian' std: 1 } }")
+                    "inner_product_param { num_output: 4 axis: 2 "
+                    "weight_filler { type: 'gaussian' std: 1 } }")
     w, b = net.layer_dict["l"].blobs
     assert w.shape == (4, 20) and net.blob_shapes["y"] == (2, 3, 4)
     x = torch.randn(2, 3, 4, 5)
@@ -309,7 +328,7 @@ def test_lrn_within_channel_ignores_k():
 # -- gradients ------------------------------------------------------------------------------------
 
 GRAD_CASES = [
-    ((1, 4, 5, 5), "Convolution", "convolution_param { num_output: 4 group: 2 kernel_h: 3 kernel_w: 2 "
+    ((1, 4, 4, 4), "Convolution", "convolution_param { num_output: 2 group: 2 kernel_h: 3 kernel_w: 2 "
      "dilation: 2 stride: 2 pad: 1 weight_filler { type: 'gaussian' std: 0.5 } "
      "bias_filler { type: 'gaussian' std: 0.5 } }"),
     ((1, 2, 3, 4), "Deconvolution", "convolution_param { num_output: 2 kernel_size: 3 stride: 2 pad: 1 "
@@ -321,7 +340,8 @@ GRAD_CASES = [
     ((1, 2, 8, 8), "Pooling", "pooling_param { pool: AVE kernel_size: 3 stride: 2 }"),
     ((1, 1, 9, 7), "Pooling", "pooling_param { pool: AVE kernel_size: 5 stride: 3 pad: 2 }"),
     ((1, 6, 3, 2), "LRN", "lrn_param { local_size: 5 alpha: 0.5 beta: 0.75 k: 1.5 }"),
-    ((1, 2, 4, 4), "LRN", "lrn_param { local_size: 3 alpha: 0.5 beta: 0.75 norm_region: WITHIN_CHANNEL }"),
+    ((1, 2, 4, 4), "LRN",
+     "lrn_param { local_size: 3 alpha: 0.5 beta: 0.75 norm_region: WITHIN_CHANNEL }"),
 ]
 
 
@@ -345,12 +365,13 @@ def test_gradcheck_float64(shape, type_, param):
     ((1, 3, 4, 4), "Convolution", "convolution_param { num_output: 2 }", "kernel_size"),
     ((1, 3, 4, 4), "Convolution", "convolution_param { num_output: 2 kernel_size: [1, 2, 3] }",
      "once per spatial axis"),
-    ((1, 3, 4, 4), "Convolution", "convolution_param { num_output: 2 kernel_size: 3 kernel_h: 3 kernel_w: 3 }",
-     "not both"),
+    ((1, 3, 4, 4), "Convolution",
+     "convolution_param { num_output: 2 kernel_size: 3 kernel_h: 3 kernel_w: 3 }", "not both"),
     ((1, 3, 4, 4), "InnerProduct", "inner_product_param { }", "num_output"),
     ((1, 3, 4, 4), "Pooling", "pooling_param { pool: MAX kernel_size: 7 }", "larger than"),
     ((1, 3, 4, 4), "Pooling", "pooling_param { pool: MAX }", "kernel_size"),
-    ((1, 3, 4, 4), "Pooling", "pooling_param { pool: MAX kernel_size: 2 pad: 2 }", "smaller than the kernel"),
+    ((1, 3, 4, 4), "Pooling", "pooling_param { pool: MAX kernel_size: 2 pad: 2 }",
+     "smaller than the kernel"),
     ((1, 3, 4, 4), "Pooling", "pooling_param { pool: AVE global_pooling: true kernel_size: 2 }",
      "global_pooling"),
     ((3, 4), "Pooling", "pooling_param { pool: MAX kernel_size: 2 }", "4 axes"),

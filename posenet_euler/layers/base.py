@@ -100,6 +100,14 @@ class BuildContext:
         return p
 
 
+def canonical_axis(layer: "Layer", axis: int, num_axes: int, what: str = "axis") -> int:
+    """Caffe's Blob::CanonicalAxisIndex: negative axes count from the end."""
+    if not -num_axes <= axis < num_axes:
+        bottom = f" '{layer.param.bottom[0]}'" if len(layer.param.bottom) else ""
+        raise layer.error(f"{what} {axis} is out of range for a {num_axes}-axis bottom{bottom}")
+    return axis + num_axes if axis < 0 else axis
+
+
 class Layer(nn.Module):
     """Base of every layer.
 

@@ -9,15 +9,7 @@ import math
 
 import torch
 
-from .base import Layer, register
-
-
-def canonical_axis(layer: Layer, axis: int, num_axes: int, what: str = "axis") -> int:
-    """Caffe's Blob::CanonicalAxisIndex: negative axes count from the end."""
-    if not -num_axes <= axis < num_axes:
-        raise layer.error(f"{what} {axis} is out of range for a {num_axes}-axis bottom "
-                          f"'{layer.param.bottom[0]}'")
-    return axis + num_axes if axis < 0 else axis
+from .base import Layer, canonical_axis, register
 
 
 def _count(shape, start=0, end=None) -> int:

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from .base import Layer, register
-from .common import canonical_axis
+from .base import canonical_axis
 
 _FLT_MIN_LOG = math.log(float(np.finfo(np.float32).tiny))
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 
 from .base import Layer, register
-from .common import canonical_axis
+from .base import canonical_axis
 
 
 @register("BatchNorm")

@@ -8,7 +8,6 @@ average is exactly Caffe's.
 """
 from __future__ import annotations
 
-import torch
 import torch.nn.functional as F
 
 from .base import Layer, register

@@ -119,7 +119,8 @@ class PoolingLayer(Layer):
 
     def _out_hw(self, h: int, w: int) -> tuple[int, int]:
         k, s, p = self._geometry(h, w)
-        out = tuple(caffe_pooled_size(n, kk, ss, pp, self.ceil) for n, kk, ss, pp in zip((h, w), k, s, p))
+        out = tuple(caffe_pooled_size(n, kk, ss, pp, self.ceil)
+                    for n, kk, ss, pp in zip((h, w), k, s, p))
         if min(out) <= 0:
             raise self.error(f"kernel {k} with pad {p} and stride {s} gives output size {out} on a "
                              f"{h}x{w} input (bottom '{self.param.bottom[0]}'); the kernel is larger "

@@ -9,17 +9,10 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from .base import Layer, register
+from .base import Layer, canonical_axis, register
 
 _CONV = {1: F.conv1d, 2: F.conv2d, 3: F.conv3d}
 _DECONV = {1: F.conv_transpose1d, 2: F.conv_transpose2d, 3: F.conv_transpose3d}
-
-
-def canonical_axis(layer: Layer, axis: int, num_axes: int, what: str = "axis") -> int:
-    """Caffe's Blob::CanonicalAxisIndex: negative axes count from the end."""
-    if not -num_axes <= axis < num_axes:
-        raise layer.error(f"{what} {axis} is out of range for a {num_axes}-axis bottom")
-    return axis + num_axes if axis < 0 else axis
 
 
 def _spatial(layer: Layer, cp, name: str, n: int, default: int) -> list[int]:

@@ -1,0 +1,392 @@
+"""Evaluation: run a TEST net once over every frame of a test LMDB and measure its pose errors.
+
+Frames are read with one cursor in key order (the test sequence order), transformed as the TEST
+Data layer does (centre crop to the net's input size, mean image subtracted at the crop offset; the
+data helper's :class:`~posenet_euler.data.transform.DataTransformer`), and pushed through the net
+in batches. Orientation errors are quaternion angles (paper §3.2, eqs. 2-3): Euler outputs and
+labels are turned into quaternions first, quaternion outputs are normalised. The results go to
+``per_frame.csv`` and ``summary.json``, each written to a temporary name and ``os.replace``d.
+"""
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import io
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import geometry, log
+from .errors import ConfigError, DataError, ModelFileError, NetError
+from .metrics import summarize_errors
+
+ROT_TOKENS = ("rot", "euler", "wpqr", "quat")
+SUMMARY_KEYS = ("frames", "median_position_m", "mean_position_m", "median_orientation_deg",
+                "mean_orientation_deg")
+CSV_COLUMNS = (
+    ["frame", "key", "image"]
+    + [f"true_{c}" for c in "xyz"] + [f"pred_{c}" for c in "xyz"]
+    + [f"true_q{c}" for c in "wxyz"] + [f"pred_q{c}" for c in "wxyz"]
+    + [f"true_{c}" for c in ("yaw", "pitch", "roll")] + [f"pred_{c}" for c in ("yaw", "pitch", "roll")]
+    + ["position_error_m", "orientation_error_deg"]
+)
+
+
+# -- small helpers ---------------------------------------------------------------------------
+
+def write_text_atomic(path, text: str) -> None:
+    """``text`` into ``path`` via a temporary file in the same folder and ``os.replace``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "w", newline="", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if tmp.exists():
+            tmp.unlink()
+        raise
+
+
+def read_manifest(lmdb_path) -> tuple[dict | None, Path | None]:
+    """The scene's manifest.json (beside the LMDB folder), or (None, None)."""
+    p = Path(lmdb_path).resolve().parent / "manifest.json"
+    if not p.is_file():
+        return None, None
+    try:
+        return json.loads(p.read_text()), p
+    except (OSError, ValueError) as exc:
+        raise DataError(f"{p}: cannot read the manifest ({exc})") from None
+
+
+def _layout_name(name: str) -> str:
+    from .data.labels import canonical_layout
+    return canonical_layout(name)
+
+
+def resolve_layout(label: str | None, manifest: dict | None, manifest_path, lmdb) -> str | None:
+    """--label against the manifest's label_layout; a disagreement is an error."""
+    ours = _layout_name(label) if label else None
+    if manifest and manifest.get("label_layout"):
+        theirs = _layout_name(manifest["label_layout"])
+        if ours and ours != theirs:
+            raise ConfigError(f"--label {label} but {manifest_path} says the labels of {lmdb} are "
+                              f"'{manifest['label_layout']}'")
+        if theirs == "euler":
+            conv = str(manifest.get("euler_convention", "")).lower()
+            # Errors are only right if the labels use geometry.py's convention.
+            if conv and not all(t in conv for t in ("zyx", "intrinsic", "degree")):
+                raise DataError(f"{manifest_path}: euler_convention '{manifest['euler_convention']}'"
+                                f" is not this package's (ZYX intrinsic, degrees)")
+        return theirs
+    return ours
+
+
+def find_mean(lmdb, manifest: dict | None, explicit=None) -> Path | None:
+    if explicit:
+        p = Path(explicit)
+        if not p.is_file():
+            raise ConfigError(f"--mean {explicit}: no such file")
+        return p
+    parent = Path(lmdb).resolve().parent
+    names = [manifest.get("mean_file")] if manifest and manifest.get("mean_file") else []
+    for name in names + ["mean.binaryproto"]:
+        if (parent / name).is_file():
+            return parent / name
+    return None
+
+
+def find_frames(lmdb, manifest: dict | None) -> tuple[dict[str, str], Path | None]:
+    """key -> image path (relative to the scene) from the split's frames file, when there is one."""
+    from .data.lmdb_writer import read_frames_txt
+    lmdb = Path(lmdb).resolve()
+    cands = []
+    for split in (manifest or {}).get("splits", {}).values():
+        if split.get("lmdb") == lmdb.name and split.get("frames"):
+            cands.append(lmdb.parent / split["frames"])
+    stem = lmdb.name[:-5] if lmdb.name.endswith("_lmdb") else lmdb.name
+    cands += [lmdb.parent / f"{stem}_frames.txt", lmdb.parent / "frames.txt", lmdb / "frames.txt"]
+    for p in cands:
+        if p.is_file():
+            try:
+                return dict(read_frames_txt(p)), p
+            except ValueError as exc:
+                raise DataError(f"{p}: not a '<key> <image>' list ({exc})") from None
+    return {}, None
+
+
+# -- the net ---------------------------------------------------------------------------------
+
+def prepare_net_param(model):
+    """The net to run: a deploy net as is; a train_val net with its Data layers made Inputs."""
+    from .caffe import caffe_pb2
+    from .caffe.io import read_net_param
+    from .models import replace_data_with_inputs
+    net_param = read_net_param(model)
+    inputs = [t for lp in net_param.layer if lp.type == "Input" for t in lp.top]
+    mean_file = None
+    if "data" not in inputs:
+        data = [lp for lp in net_param.layer if lp.type == "Data"]
+        if not data:
+            raise NetError(f"{model}: no Input or Data layer gives a 'data' blob")
+        test = [lp for lp in data if any(r.phase == caffe_pb2.TEST for r in lp.include)] or data
+        mean_file = test[0].transform_param.mean_file or None
+        replace_data_with_inputs(net_param)
+        log.info(f"{model}: Data layers replaced by an Input layer (crop "
+                 f"{test[0].transform_param.crop_size})")
+    return net_param, mean_file
+
+
+def input_shape(net_param, blob: str = "data") -> tuple[int, int, int]:
+    for lp in net_param.layer:
+        if lp.type == "Input" and blob in lp.top:
+            shapes = list(lp.input_param.shape)
+            s = shapes[list(lp.top).index(blob)] if len(shapes) > 1 else shapes[0]
+            if len(s.dim) != 4:
+                raise NetError(f"Input layer '{lp.name}': '{blob}' has shape {list(s.dim)}, "
+                               f"expected N x C x H x W")
+            return int(s.dim[1]), int(s.dim[2]), int(s.dim[3])
+    raise NetError(f"net '{net_param.name}': no Input layer gives '{blob}'")
+
+
+def detect_head_blobs(net_param, xyz_blob=None, rot_blob=None) -> tuple[str, str]:
+    """The final head's position and orientation blobs: the last InnerProduct tops naming "xyz"
+    and one of rot/euler/wpqr/quat, preferring the cls3/loss3 head."""
+    tops = [t for lp in net_param.layer if lp.type == "InnerProduct" for t in lp.top]
+
+    def pick(tokens, what):
+        hits = [t for t in tops if any(k in t.lower() for k in tokens)]
+        final = [t for t in hits if t.lower().startswith(("cls3", "loss3"))]
+        if not (final or hits):
+            raise NetError(f"net '{net_param.name}': no InnerProduct top names {'/'.join(tokens)} "
+                           f"(tops: {', '.join(tops) or 'none'}); pass --{what}-blob")
+        return (final or hits)[-1]
+
+    xyz = xyz_blob or pick(("xyz",), "xyz")
+    rot = rot_blob or pick(ROT_TOKENS, "rot")
+    return xyz, rot
+
+
+# -- reading the LMDB ------------------------------------------------------------------------
+
+def iter_batches(lmdb, batch: int, shape_chw, mean: np.ndarray | None, mean_source, layout):
+    """(keys, images float32 (n, C, h, w), labels float64 (n, L)) in key order."""
+    from .caffe import caffe_pb2
+    from .data.lmdb_reader import LmdbReader, datum_to_array, has_pixel_bytes
+    from .data.transform import DataTransformer
+    from .data.labels import label_size
+
+    c, h, w = shape_chw
+    tf = DataTransformer(caffe_pb2.TransformationParameter(), "TEST", mean=mean,
+                         mean_source=str(mean_source) if mean_source else None)
+    checked = set()
+    want = label_size(layout) if layout else None
+    keys, imgs, labels = [], [], []
+    with LmdbReader(lmdb) as reader:
+        for key, d in reader.iter_datums():
+            where = reader.where(key)
+            if not has_pixel_bytes(d):
+                raise DataError(f"{where}: pixels are in float_data, so the Datum has no pose label")
+            lab = np.asarray(d.float_data, dtype=np.float64)
+            if want is None:
+                want = lab.size
+            if lab.size != want:
+                raise DataError(f"{where}: label has {lab.size} floats, expected {want}"
+                                + (f" (layout {layout})" if layout else " (as the first frame)"))
+            img = datum_to_array(d, where)
+            if img.shape not in checked:
+                tf.check(img.shape, where)        # validates the mean against the full image
+                if img.shape[0] != c or img.shape[1] < h or img.shape[2] < w:
+                    raise DataError(f"{where}: image is {'x'.join(map(str, img.shape))} (CxHxW) "
+                                    f"but the net takes {c}x{h}x{w} crops")
+                checked.add(img.shape)
+            out = np.empty((c, h, w), np.float32)
+            # Caffe's TEST crop: integer-division centre offsets, the mean cut at the same place.
+            tf.transform_into(out, img, False, (img.shape[1] - h) // 2, (img.shape[2] - w) // 2)
+            keys.append(key.decode("ascii", "replace"))
+            imgs.append(out)
+            labels.append(lab)
+            if len(keys) == batch:
+                yield keys, np.stack(imgs), np.stack(labels)
+                keys, imgs, labels = [], [], []
+    if keys:
+        yield keys, np.stack(imgs), np.stack(labels)
+
+
+# -- the evaluation --------------------------------------------------------------------------
+
+@dataclass
+class EvalResult:
+    keys: list[str]
+    images: list[str]
+    true_pos: np.ndarray
+    pred_pos: np.ndarray
+    true_quat: np.ndarray
+    pred_quat: np.ndarray
+    position_errors: np.ndarray
+    orientation_errors: np.ndarray
+    summary: dict = field(default_factory=dict)
+
+
+def rotations_to_quat(rot: np.ndarray, kind: str, where: str) -> np.ndarray:
+    """(n, 3) Euler degrees or (n, 4) quaternions -> unit quaternions (n, 4)."""
+    try:
+        return geometry.euler_to_quat(rot) if kind == "euler" else geometry.normalize_quat(rot)
+    except ValueError as exc:
+        raise DataError(f"{where}: {exc}") from None
+
+
+def _rot_kind(n: int, what: str) -> str:
+    if n == 3:
+        return "euler"
+    if n == 4:
+        return "quaternion"
+    raise NetError(f"{what} has {n} values per frame; expected 3 (Euler) or 4 (quaternion)")
+
+
+def evaluate(model, weights, lmdb, *, label: str | None = None, mean=None, no_mean: bool = False,
+             batch: int = 32, device="cpu", xyz_blob: str | None = None,
+             rot_blob: str | None = None) -> EvalResult:
+    import torch
+
+    from .caffe.io import read_binaryproto
+    from .net import Net
+
+    if batch < 1:
+        raise ConfigError(f"--batch must be at least 1, got {batch}")
+    lmdb = Path(lmdb)
+    if not (lmdb / "data.mdb").is_file():
+        raise DataError(f"{lmdb}: no LMDB here (expected the folder holding data.mdb)")
+    manifest, manifest_path = read_manifest(lmdb)
+    layout = resolve_layout(label, manifest, manifest_path, lmdb)
+    net_param, net_mean = prepare_net_param(model)
+    mean_path = None if no_mean else find_mean(lmdb, manifest, mean)
+    if mean_path is None and not no_mean and net_mean:
+        mean_path = Path(net_mean) if Path(net_mean).is_file() else None
+    if mean_path is None and not no_mean:
+        raise ConfigError(f"no mean image for {lmdb}: none beside it (mean.binaryproto) and none "
+                          f"given; pass --mean FILE, or --no-mean for a net trained without one")
+    mean_arr = read_binaryproto(mean_path) if mean_path else None
+    shape = input_shape(net_param)
+    xyz_name, rot_name = detect_head_blobs(net_param, xyz_blob, rot_blob)
+
+    net = Net(net_param, phase="TEST")
+    for w in str(weights).split(","):
+        res = net.copy_from(w)
+        if res["missing"]:
+            raise ModelFileError(f"{w}: has no weights for layer(s) {', '.join(res['missing'])} of "
+                                 f"net '{net.name}'; is it the right model?")
+    net = net.to(device).eval()
+    all_tops = {t for ts in net.top_names.values() for t in ts}
+    for b in (xyz_name, rot_name):
+        if b not in all_tops:
+            raise NetError(f"net '{net.name}' has no blob '{b}'")
+    frames_map, frames_path = find_frames(lmdb, manifest)
+    log.info(f"Evaluating {model} with {weights} on {lmdb} (labels "
+             f"{layout or 'inferred'}, outputs {xyz_name} / {rot_name}, input {'x'.join(map(str, shape))})")
+
+    keys, labels, pos, rots = [], [], [], []
+    with torch.no_grad():
+        for bkeys, imgs, labs in iter_batches(lmdb, batch, shape, mean_arr, mean_path, layout):
+            feed = {"data": torch.from_numpy(imgs)}
+            if "label" in net.inputs:
+                feed["label"] = torch.from_numpy(labs.astype(np.float32))
+            net.forward(**feed)
+            p = net.blobs[xyz_name].detach().to("cpu", torch.float64).numpy().reshape(len(bkeys), -1)
+            r = net.blobs[rot_name].detach().to("cpu", torch.float64).numpy().reshape(len(bkeys), -1)
+            if p.shape[1] != 3:
+                raise NetError(f"blob '{xyz_name}' has {p.shape[1]} values per frame, expected 3")
+            keys += bkeys
+            labels.append(labs)
+            pos.append(p)
+            rots.append(r)
+    if not keys:
+        raise DataError(f"{lmdb}: empty LMDB, nothing to evaluate")
+    labels, pos, rots = np.concatenate(labels), np.concatenate(pos), np.concatenate(rots)
+    if layout is None:
+        layout = {6: "euler", 7: "quaternion"}.get(labels.shape[1])
+        if layout is None:
+            raise DataError(f"{lmdb}: labels have {labels.shape[1]} floats; give --label")
+    pred_kind = _rot_kind(rots.shape[1], f"blob '{rot_name}'")
+    bad = ~np.all(np.isfinite(np.concatenate([pos, rots], 1)), axis=1)
+    if bad.any():
+        raise DataError(f"net output is not finite for {int(bad.sum())} frame(s), first key "
+                        f"{keys[int(np.argmax(bad))]}")
+    true_pos, true_rot = labels[:, :3], labels[:, 3:]
+    true_q = rotations_to_quat(true_rot, layout, f"{lmdb} labels")
+    pred_q = rotations_to_quat(rots, pred_kind, f"blob '{rot_name}'")
+    pos_err = geometry.position_error(pos, true_pos)
+    ori_err = geometry.orientation_error_deg(pred_q, true_q)
+    summary = summarize_errors(pos_err, ori_err)
+    summary.update({
+        "max_position_m": float(pos_err.max()), "max_orientation_deg": float(ori_err.max()),
+        "label_layout": layout, "prediction": pred_kind,
+        "orientation_metric": "2*acos(|<q_pred, q_true>|) in degrees (paper eq. 2-3)",
+        "euler_convention": "ZYX intrinsic (yaw, pitch, roll), degrees",
+        "model": os.path.abspath(model), "weights": ",".join(os.path.abspath(w) for w in
+                                                             str(weights).split(",")),
+        "lmdb": str(lmdb.resolve()), "mean_file": str(Path(mean_path).resolve()) if mean_path else None,
+        "frames_file": str(frames_path) if frames_path else None,
+        "scene": (manifest or {}).get("scene"), "xyz_blob": xyz_name, "rot_blob": rot_name,
+        "input_shape_chw": list(shape), "batch": batch, "device": str(device),
+        "created": _dt.datetime.now().isoformat(timespec="seconds"),
+    })
+    return EvalResult(keys=keys, images=[frames_map.get(k, "") for k in keys], true_pos=true_pos,
+                      pred_pos=pos, true_quat=true_q, pred_quat=pred_q, position_errors=pos_err,
+                      orientation_errors=ori_err, summary=summary)
+
+
+# -- writing ---------------------------------------------------------------------------------
+
+def per_frame_csv(res: EvalResult) -> str:
+    te = geometry.quat_to_euler(res.true_quat)
+    pe = geometry.quat_to_euler(res.pred_quat)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(CSV_COLUMNS)
+    for i, key in enumerate(res.keys):
+        nums = np.concatenate([res.true_pos[i], res.pred_pos[i], res.true_quat[i], res.pred_quat[i],
+                               te[i], pe[i], [res.position_errors[i], res.orientation_errors[i]]])
+        w.writerow([i, key, res.images[i]] + [repr(float(v)) for v in nums])
+    return buf.getvalue()
+
+
+def write_results(res: EvalResult, out, plots: bool = True) -> dict:
+    """per_frame.csv, the plots and summary.json (last, so it marks a complete evaluation)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / "per_frame.csv", per_frame_csv(res))
+    res.summary["per_frame"] = "per_frame.csv"
+    if plots:
+        from . import plots as _plots
+        res.summary["plots"] = _plots.evaluation_plots(res, out)
+    write_text_atomic(out / "summary.json", json.dumps(res.summary, indent=2) + "\n")
+    return res.summary
+
+
+def read_per_frame(path) -> dict[str, np.ndarray]:
+    """A per_frame.csv back as columns (numbers as float64, key/image as str arrays)."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    cols = {}
+    for c in CSV_COLUMNS:
+        vals = [r[c] for r in rows]
+        cols[c] = np.asarray(vals) if c in ("key", "image") else np.asarray(vals, dtype=np.float64)
+    return cols
+
+
+def summary_lines(summary: dict) -> list[str]:
+    return [f"Median error: {summary['median_position_m']:.2f} m, "
+            f"{summary['median_orientation_deg']:.2f}°",
+            f"Mean error: {summary['mean_position_m']:.2f} m, "
+            f"{summary['mean_orientation_deg']:.2f}°"]
+
+
+__all__ = ["EvalResult", "evaluate", "write_results", "read_per_frame", "per_frame_csv",
+           "detect_head_blobs", "input_shape", "resolve_layout", "summary_lines",
+           "write_text_atomic", "CSV_COLUMNS", "SUMMARY_KEYS"]

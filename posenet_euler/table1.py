@@ -1,0 +1,192 @@
+"""The paper's Table 1 beside our results, as a Markdown table.
+
+The paper's numbers come from ``caffe_models/paper_table1.csv`` (kept as printed, text not floats);
+ours from ``runs/<scene>/<model>/summary.json`` written by ``posenet-euler eval``. Model folders
+``posenet_quaternion*`` are compared with the paper's PoseNet column, ``posenet_euler*`` with its
+Euler column ("Our method"); ``mean_pose_baseline`` and any other folder with a summary get rows
+of their own without paper numbers. Scenes in runs/ that the paper does not have (e.g. synthetic)
+come after the paper's eight.
+"""
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from . import log
+
+PAPER_CSV = Path(__file__).resolve().parent.parent / "caffe_models" / "paper_table1.csv"
+METHODS = (("posenet_quaternion", "posenet", "PoseNet (quaternion)"),
+           ("posenet_euler", "euler", "Euler"))
+BASELINE = "mean_pose_baseline"
+NO_DATA = "no data"
+DASH = "—"
+_STATS = ("median", "mean")
+
+
+@dataclass
+class PaperRow:
+    scene: str
+    folder: str
+    train_frames: str
+    test_frames: str
+    values: dict[str, str]          # e.g. "posenet_median_pos_m" -> "0.32", as printed
+
+    @property
+    def leaf(self) -> str:
+        return self.folder.rstrip("/").split("/")[-1]
+
+    def cell(self, method: str, stat: str) -> str:
+        return (f"{self.values[f'{method}_{stat}_pos_m']} m, "
+                f"{self.values[f'{method}_{stat}_ori_deg']}°")
+
+    def number(self, method: str, stat: str) -> tuple[float, float]:
+        return (float(self.values[f"{method}_{stat}_pos_m"]),
+                float(self.values[f"{method}_{stat}_ori_deg"]))
+
+
+@dataclass
+class Run:
+    name: str                       # model folder name
+    summary: dict | None = None
+    problem: str | None = None      # why the summary is unusable
+
+
+@dataclass
+class Paper:
+    rows: list[PaperRow]
+    notes: list[str] = field(default_factory=list)
+    source: str = ""
+
+
+def load_paper(path=None) -> Paper:
+    path = Path(path or PAPER_CSV)
+    text = path.read_text(encoding="utf-8").splitlines()
+    notes, source = [], ""
+    for line in text:
+        if line.startswith("#"):
+            body = line.lstrip("#").strip()
+            if body.lower().startswith("note:"):
+                notes.append(body[5:].strip())
+            elif body.lower().startswith("source:") and not source:
+                source = body[7:].strip()
+    rows = []
+    for r in csv.DictReader(line for line in text if line.strip() and not line.startswith("#")):
+        values = {k: v for k, v in r.items() if k.startswith(("posenet_", "euler_"))}
+        rows.append(PaperRow(r["scene"], r["folder"], r["train_frames"], r["test_frames"], values))
+    return Paper(rows, notes, source)
+
+
+def method_of(model_dir: str) -> str | None:
+    for prefix, method, _ in METHODS:
+        if model_dir.startswith(prefix):
+            return method
+    return None
+
+
+def _read_summary(path: Path) -> Run:
+    run = Run(path.parent.name)
+    try:
+        s = json.loads(path.read_text())
+        keys = ("frames", "median_position_m", "median_orientation_deg", "mean_position_m",
+                "mean_orientation_deg")
+        missing = [k for k in keys if not isinstance(s.get(k), (int, float))]
+        if missing:
+            run.problem = f"summary.json lacks {', '.join(missing)}"
+        else:
+            run.summary = s
+    except (OSError, ValueError) as exc:
+        run.problem = f"unreadable summary.json ({exc.__class__.__name__})"
+    if run.problem:
+        log.warning(f"{path}: {run.problem}")
+    return run
+
+
+def scan_runs(runs) -> dict[str, list[Run]]:
+    """scene folder name -> its model folders that hold a summary.json (sorted by name)."""
+    runs = Path(runs)
+    found: dict[str, list[Run]] = {}
+    if not runs.is_dir():
+        return found
+    for scene in sorted(p for p in runs.iterdir() if p.is_dir()):
+        items = [_read_summary(m / "summary.json") for m in sorted(scene.iterdir())
+                 if m.is_dir() and (m / "summary.json").is_file()]
+        if items:
+            found[scene.name] = items
+    return found
+
+
+def _ours(run: Run | None, stat: str) -> str:
+    if run is None:
+        return NO_DATA
+    if run.summary is None:
+        return run.problem or NO_DATA
+    s = run.summary
+    return f"{s[f'{stat}_position_m']:.4f} m, {s[f'{stat}_orientation_deg']:.4f}°"
+
+
+def _delta(run: Run | None, paper: PaperRow | None, method: str | None, stat: str) -> str:
+    if run is None or run.summary is None or paper is None or method is None:
+        return DASH
+    p, o = paper.number(method, stat)
+    s = run.summary
+    return (f"{s[f'{stat}_position_m'] - p:+.4f} m, "
+            f"{s[f'{stat}_orientation_deg'] - o:+.4f}°")
+
+
+def _row(scene: str, label: str, paper: PaperRow | None, method: str | None, run: Run | None
+         ) -> list[str]:
+    frames_p = paper.test_frames if paper else DASH
+    frames_o = str(run.summary["frames"]) if run and run.summary else NO_DATA
+    cells = [scene, label, run.name if run else DASH, f"{frames_p} / {frames_o}"]
+    for stat in _STATS:
+        cells += [paper.cell(method, stat) if (paper and method) else DASH, _ours(run, stat),
+                  _delta(run, paper, method, stat)]
+    return cells
+
+
+def _scene_rows(scene: str, paper: PaperRow | None, runs: list[Run]) -> list[list[str]]:
+    rows = []
+    for prefix, method, label in METHODS:
+        mine = [r for r in runs if method_of(r.name) == method]
+        for run in mine or ([None] if paper else []):
+            rows.append(_row(scene, label, paper, method, run))
+    for run in runs:
+        if method_of(run.name) is None:
+            label = "mean-pose baseline" if run.name == BASELINE else run.name
+            rows.append(_row(scene, label, None, None, run))
+    return rows
+
+
+HEADER = ["Scene", "Method", "Run", "Test frames (paper / ours)", "Median, paper", "Median, ours",
+          "Δ median (ours − paper)", "Mean, paper", "Mean, ours", "Δ mean (ours − paper)"]
+
+
+def build_table(runs, paper: Paper | None = None) -> str:
+    paper = paper or load_paper()
+    found = scan_runs(runs)
+    lower = {k.lower(): k for k in found}
+    rows, used = [], set()
+    for pr in paper.rows:
+        key = pr.leaf if pr.leaf in found else lower.get(pr.leaf.lower())
+        if key:
+            used.add(key)
+        rows += _scene_rows(pr.scene, pr, found.get(key, []) if key else [])
+    for name in sorted(set(found) - used):
+        rows += _scene_rows(name, None, found[name])
+    out = [f"Table 1 of Fang & Hu beside our runs in {Path(runs)}/ "
+           f"(errors in metres and degrees; Δ = ours − paper).", ""]
+    out.append("| " + " | ".join(HEADER) + " |")
+    out.append("|" + "|".join("---" for _ in HEADER) + "|")
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    if paper.source or paper.notes:
+        out.append("")
+    if paper.source:
+        out.append(f"Paper numbers: {paper.source}, as printed.")
+    out += [f"Note: {n}" for n in paper.notes]
+    return "\n".join(out) + "\n"
+
+
+__all__ = ["PAPER_CSV", "Paper", "PaperRow", "Run", "load_paper", "scan_runs", "build_table",
+           "method_of"]
