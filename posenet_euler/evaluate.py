@@ -193,6 +193,9 @@ def iter_batches(lmdb, batch: int, shape_chw, mean: np.ndarray | None, mean_sour
             if not has_pixel_bytes(d):
                 raise DataError(f"{where}: pixels are in float_data, so the Datum has no pose label")
             lab = np.asarray(d.float_data, dtype=np.float64)
+            if lab.size == 0:
+                raise DataError(f"{where}: no pose in float_data (a stock Caffe LMDB with class "
+                                f"labels?)")
             if want is None:
                 want = lab.size
             if lab.size != want:

@@ -6,7 +6,6 @@ day, wall time with microseconds, thread id, source location, then the message.
 from __future__ import annotations
 
 import datetime as _dt
-import inspect
 import os
 import sys
 import threading
@@ -37,8 +36,8 @@ def remove_file(f: TextIO) -> None:
 
 def _prefix(level: str, depth: int) -> str:
     now = _dt.datetime.now()
-    frame = inspect.stack()[depth]
-    where = f"{os.path.basename(frame.filename)}:{frame.lineno}"
+    frame = sys._getframe(depth)  # inspect.stack() costs milliseconds per line
+    where = f"{os.path.basename(frame.f_code.co_filename)}:{frame.f_lineno}"
     return (f"{level}{now:%Y%m%d %H:%M:%S}.{now.microsecond:06d} {threading.get_native_id():5d} "
             f"{where}]")
 

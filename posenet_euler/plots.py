@@ -49,11 +49,22 @@ def _stat_lines(ax, values, unit: str) -> None:
 
 # -- evaluation --------------------------------------------------------------------------------
 
-def plot_errors_per_frame(pos_err, ori_err, path, title: str | None = None) -> Path:
-    """Fig. 3: position and orientation error of every test frame, in sequence order."""
+def sequence_starts(images) -> list[int]:
+    """Indices where the folder part of the image path changes (7-Scenes seq-NN/ boundaries)."""
+    folders = [str(p).rsplit("/", 1)[0] if "/" in str(p) else "" for p in images]
+    return [i for i in range(1, len(folders)) if folders[i] != folders[i - 1]]
+
+
+def plot_errors_per_frame(pos_err, ori_err, path, title: str | None = None,
+                          starts=()) -> Path:
+    """Fig. 3: position and orientation error of every test frame, in sequence order; ``starts``
+    (frame indices) are drawn as thin vertical lines where a new sequence begins."""
     pos_err, ori_err = np.asarray(pos_err, float), np.asarray(ori_err, float)
     fig, ax = _figure(2, 1, (9.0, 5.5))
     idx = np.arange(pos_err.size)
+    for a in ax[:, 0]:
+        for s in starts:
+            a.axvline(s - 0.5, color="0.7", lw=0.6)
     ax[0, 0].plot(idx, pos_err, lw=0.8, color="tab:blue")
     ax[0, 0].set_ylabel("position error (m)")
     _stat_lines(ax[0, 0], pos_err, " m")
@@ -83,12 +94,14 @@ def plot_error_cdf(pos_err, ori_err, path, title: str | None = None) -> Path:
     return _save(fig, path)
 
 
-def plot_trajectory(true_xyz, pred_xyz, path, title: str | None = None) -> Path:
-    """The test trajectory seen from above (x-y): ground truth against the predictions."""
+def plot_trajectory(true_xyz, pred_xyz, path, title: str | None = None, starts=()) -> Path:
+    """The test trajectory seen from above (x-y): ground truth against the predictions; the
+    ground-truth line is broken at ``starts`` so separate sequences are not joined."""
     t, p = np.asarray(true_xyz, float), np.asarray(pred_xyz, float)
     fig, ax = _figure(1, 1, (6.5, 6.0))
     a = ax[0, 0]
-    a.plot(t[:, 0], t[:, 1], "-", lw=1.2, color="k", label="ground truth")
+    line = np.insert(t[:, :2], list(starts), np.nan, axis=0) if len(starts) else t[:, :2]
+    a.plot(line[:, 0], line[:, 1], "-", lw=1.2, color="k", label="ground truth")
     a.plot(p[:, 0], p[:, 1], ".", ms=3, color="tab:red", alpha=0.7, label="predicted")
     a.set_xlabel("x (m)")
     a.set_ylabel("y (m)")
@@ -104,11 +117,13 @@ def evaluation_plots(res, out) -> list[str]:
     out = Path(out)
     scene = res.summary.get("scene")
     tag = f" ({scene})" if scene else ""
+    starts = sequence_starts(res.images)
     plot_errors_per_frame(res.position_errors, res.orientation_errors, out / EVAL_PLOTS[0],
-                          "Orientation and position errors of the test frames" + tag)
+                          "Orientation and position errors of the test frames" + tag, starts)
     plot_error_cdf(res.position_errors, res.orientation_errors, out / EVAL_PLOTS[1],
                    "Cumulative error distributions" + tag)
-    plot_trajectory(res.true_pos, res.pred_pos, out / EVAL_PLOTS[2], "Trajectory from above" + tag)
+    plot_trajectory(res.true_pos, res.pred_pos, out / EVAL_PLOTS[2], "Trajectory from above" + tag,
+                    starts)
     return list(EVAL_PLOTS)
 
 
@@ -217,5 +232,5 @@ def plot_training_logs(logs, path) -> Path:
     return _save(fig, path)
 
 
-__all__ = ["EVAL_PLOTS", "TrainingLog", "parse_training_log", "plot_training_logs", "log_title",
+__all__ = ["EVAL_PLOTS", "TrainingLog", "sequence_starts", "parse_training_log", "plot_training_logs", "log_title",
            "plot_errors_per_frame", "plot_error_cdf", "plot_trajectory", "evaluation_plots"]

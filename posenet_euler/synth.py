@@ -5,18 +5,25 @@ z = 0.  Camera frame is 7-Scenes/OpenCV: x right, y down, z forward (optical axi
 ``frame-NNNNNN.pose.txt`` is the 4x4 camera-to-world matrix ``[R | t]`` with R's columns the camera
 axes in world coordinates and t the camera centre.  Heading is the azimuth of the optical axis,
 ``atan2(f_y, f_x)`` (0 = looking along world +x, counter-clockwise positive); pitch is its elevation
-(positive up); roll turns about the optical axis.  Intrinsics are the 7-Scenes Kinect's (fx = fy =
-585, cx = 320, cy = 240 at 640x480), scaled for other sizes.
+(positive up); roll turns right-handedly about the optical axis (image x towards image y).
+Intrinsics are the 7-Scenes Kinect's (fx = fy = 585, cx = 320, cy = 240 at 640x480), scaled per
+axis for other sizes.  Each frame is rendered from its pose exactly as the pose.txt text reads.
 
-Poses.  Training sequences are fast bouncing Lissajous paths (a smoothed triangle wave per
-coordinate: uniform density, no clumping at the box faces) that fill the region
-``REGION_CENTER +- REGION_HALF`` (x, y) with heading ``+-HEADING_HALF`` around +x, pitch
-``+-PITCH_HALF`` and roll ``+-ROLL_HALF``.  Camera height follows a smooth function of the floor
-position (spanning ~0.5 m) plus a small wobble, so the 4-D region a test pose must be near in
-(x, y, z, heading) is really 3-D, which 1200 frames cover densely.  Test sequences are slower,
-distinct paths inside 80 % of the same ranges, passing between the training paths.  The number of
-cycles per sequence is fixed, so ``n`` only sets how densely a sequence samples its path.  The
-optional ``spin`` sequence turns the heading through one full 360 deg (crossing +-180 deg halfway).
+Poses.  A small CNN trained on a few separate trajectories did not beat the mean pose on a distinct
+test trajectory, so training views here cover the test region densely.  Training sequences are
+fast bouncing Lissajous paths (a smoothed triangle wave per coordinate: near-uniform density, no
+clumping at the box faces) filling the region ``REGION_CENTER +- REGION_HALF`` in (x, y), heading
+``+-HEADING_HALF`` deg around +x, pitch ``+-PITCH_HALF``, roll ``+-ROLL_HALF``; they move ~15 cm
+and ~9 deg per frame (like a 30 Hz video kept every ~10th frame).  Camera height follows a smooth
+function of the floor position (``camera_height``, spanning ~0.45 m) plus a +-4 cm wobble, so the
+(x, y, z, heading) region is effectively 3-D and 1200 frames fill it: for 40 seeds, every test
+frame has a training frame within 0.3 m and 15 deg.  Test sequences are slower (~4 cm, ~2 deg per
+frame), distinct paths inside 80 % of the same ranges, passing between the training paths.  Cycles
+per sequence are fixed, so ``n`` only sets how densely a sequence samples its path.  The optional
+``spin`` sequence turns the heading through one full 360 deg (crossing +-180 deg halfway).
+
+Default scene: 4 train x 300 + 2 test x 200 = 1600 frames (seq-01..04 train, seq-05..06 test);
+``include_spin`` adds seq-07 (360 frames), listed in no split file unless ``spin_split`` says so.
 
 The room (geometry and textures) is fixed; ``seed`` only drives the trajectories.  Output is
 deterministic: the same seed, sizes and generator version give byte-identical files.
@@ -48,7 +55,7 @@ DEFAULT_FRAMES = {"train": 300, "test": 200, "spin": 360}
 _KIND_CODE = {"train": 1, "test": 2, "spin": 3}
 # Cycles per sequence of (x, y, heading, z-wobble, pitch, roll); incommensurate so each path fills
 # its box; further sequences reuse a row at a scaled rate.
-_TRAIN_CYCLES = 1.4 * np.array([[5.23, 7.41, 8.87, 1.31, 2.71, 3.37],
+_TRAIN_CYCLES = 1.2 * np.array([[5.23, 7.41, 8.87, 1.31, 2.71, 3.37],
                                 [7.83, 5.59, 6.29, 1.77, 3.13, 2.29],
                                 [6.61, 8.53, 5.17, 1.13, 2.41, 3.79],
                                 [8.27, 6.13, 7.67, 1.53, 3.59, 2.83]])
@@ -98,7 +105,7 @@ def pose_angles(T):
 
 
 def trajectory(kind: str, n: int, seed: int = 0, index: int = 0) -> np.ndarray:
-    """(n, 4, 4) camera-to-world poses of sequence ``index`` of ``kind`` ('train', 'test', 'spin')."""
+    """(n, 4, 4) camera-to-world poses of sequence ``index`` of a kind: train, test or spin."""
     if kind not in _KIND_CODE:
         raise ConfigError(f"synth: unknown trajectory kind {kind!r} (train, test or spin)")
     if n < 1 or seed < 0 or index < 0:
@@ -167,7 +174,8 @@ class _Texture:
 
     def __init__(self, c0, c1, pattern, param, grad=None, noise=(0.6, 0.35, 0.0), rects=()):
         self.c0, self.c1 = np.array(c0, np.float32) / 255, np.array(c1, np.float32) / 255
-        self.pattern, self.param, self.grad, self.noise, self.rects = pattern, param, grad, noise, rects
+        self.pattern, self.param, self.grad = pattern, param, grad
+        self.noise, self.rects = noise, rects
 
     def __call__(self, a, b):
         m = _pattern(self.pattern, a, b, self.param)[:, None]
@@ -187,30 +195,36 @@ class _Texture:
 
 # Walls in order -x, +x, -y, +y, -z (floor), +z (ceiling); a is the first remaining world axis
 # (x before y before z) and b the second, so walls get (a, b) = (y or x, z), floor/ceiling (x, y).
+_T = _Texture
 _WALLS = [
-    _Texture((40, 60, 160), (220, 225, 240), "stripes", (0.35, 0.0), (-3.5, 3.5, (0, 0, 90), (90, 200, 255))),
-    _Texture((200, 30, 30), (250, 220, 60), "checker", 0.5, (-3.5, 3.5, (255, 60, 0), (255, 255, 120)),
-             rects=[(-2.6, -1.6, 1.2, 2.2, (20, 20, 20)), (-0.4, 0.6, 1.6, 2.4, (0, 160, 220)),
-                    (1.4, 2.8, 0.9, 1.7, (250, 250, 250)), (0.2, 0.9, 0.4, 0.9, (120, 0, 160))]),
-    _Texture((150, 20, 120), (60, 220, 210), "blobs", (0.45, 3.1), (-3.5, 4.0, (90, 0, 60), (255, 140, 220)),
-             rects=[(-1.0, 0.2, 1.4, 2.3, (255, 255, 0)), (1.6, 2.4, 0.6, 2.0, (0, 0, 0))]),
-    _Texture((20, 120, 40), (200, 250, 170), "stripes", (0.4, 45.0), (-3.5, 4.0, (0, 60, 30), (160, 255, 60)),
-             rects=[(0.5, 1.7, 1.3, 2.1, (230, 90, 0)), (-2.2, -1.4, 0.5, 1.5, (255, 255, 255))]),
-    _Texture((120, 80, 50), (210, 180, 140), "checker", 0.6, (-3.5, 4.0, (90, 40, 20), (240, 210, 160)),
-             rects=[(-1.8, 0.2, -0.7, 0.7, (150, 20, 40))]),
-    _Texture((235, 235, 225), (110, 110, 120), "grid", (1.0, 0.06), None, (1.5, 0.25, 5.0),
-             rects=[(0.5, 1.3, -0.4, 0.4, (255, 255, 200)), (-2.2, -1.4, 1.6, 2.4, (255, 255, 200))]),
+    _T((40, 60, 160), (220, 225, 240), "stripes", (0.35, 0.0),
+       (-3.5, 3.5, (0, 0, 90), (90, 200, 255)),
+       rects=[(-2.0, -0.8, 1.0, 2.0, (255, 150, 0)), (1.0, 1.6, 0.5, 2.4, (250, 250, 250))]),
+    _T((200, 30, 30), (250, 220, 60), "checker", 0.5, (-3.5, 3.5, (255, 60, 0), (255, 255, 120)),
+       rects=[(-2.6, -1.6, 1.2, 2.2, (20, 20, 20)), (-0.4, 0.6, 1.6, 2.4, (0, 160, 220)),
+              (1.4, 2.8, 0.9, 1.7, (250, 250, 250)), (0.2, 0.9, 0.4, 0.9, (120, 0, 160))]),
+    _T((150, 20, 120), (60, 220, 210), "blobs", (0.45, 3.1),
+       (-3.5, 4.0, (90, 0, 60), (255, 140, 220)),
+       rects=[(-1.0, 0.2, 1.4, 2.3, (255, 255, 0)), (1.6, 2.4, 0.6, 2.0, (0, 0, 0))]),
+    _T((20, 120, 40), (200, 250, 170), "stripes", (0.4, 45.0),
+       (-3.5, 4.0, (0, 60, 30), (160, 255, 60)),
+       rects=[(0.5, 1.7, 1.3, 2.1, (230, 90, 0)), (-2.2, -1.4, 0.5, 1.5, (255, 255, 255))]),
+    _T((120, 80, 50), (210, 180, 140), "checker", 0.6, (-3.5, 4.0, (90, 40, 20), (240, 210, 160)),
+       rects=[(-1.8, 0.2, -0.7, 0.7, (150, 20, 40))]),
+    _T((235, 235, 225), (110, 110, 120), "grid", (1.0, 0.06), None, (1.5, 0.25, 5.0),
+       rects=[(0.5, 1.3, -0.4, 0.4, (255, 255, 200)), (-2.2, -1.4, 1.6, 2.4, (255, 255, 200))]),
 ]
 # Axis-aligned boxes (min, max, texture) at different depths: parallax carries position.
 _OBJECTS = [
-    ((0.8, -1.8, 0.0), (1.2, -1.4, 3.0), _Texture((230, 120, 0), (40, 20, 0), "stripes", (0.25, 90.0))),
-    ((2.2, 0.6, 0.0), (3.0, 1.6, 1.2), _Texture((30, 60, 200), (250, 250, 250), "checker", 0.2)),
-    ((1.0, 0.2, 0.0), (1.8, 1.0, 0.75), _Texture((250, 230, 0), (60, 60, 60), "dots", (0.2, 0.06))),
-    ((2.8, -0.6, 0.0), (3.2, -0.2, 3.0), _Texture((120, 30, 170), (255, 200, 255), "stripes", (0.3, 0.0))),
-    ((-1.2, 2.2, 0.0), (-0.4, 3.0, 1.6), _Texture((0, 150, 90), (255, 255, 255), "grid", (0.25, 0.05))),
-    ((-0.6, -3.0, 0.0), (0.2, -2.4, 1.0), _Texture((210, 20, 40), (255, 240, 200), "checker", 0.25)),
-    ((1.5, -0.8, 2.3), (2.1, 0.2, 3.0), _Texture((0, 200, 230), (0, 50, 80), "stripes", (0.15, 30.0))),
-    ((3.4, -2.6, 0.0), (4.0, -1.6, 2.0), _Texture((255, 255, 255), (0, 0, 0), "blobs", (0.2, 7.7))),
+    ((0.8, -1.8, 0.0), (1.2, -1.4, 3.0), _T((230, 120, 0), (40, 20, 0), "stripes", (0.25, 90.0))),
+    ((2.2, 0.6, 0.0), (3.0, 1.6, 1.2), _T((30, 60, 200), (250, 250, 250), "checker", 0.2)),
+    ((1.0, 0.2, 0.0), (1.8, 1.0, 0.75), _T((250, 230, 0), (60, 60, 60), "dots", (0.2, 0.06))),
+    ((2.8, -0.6, 0.0), (3.2, -0.2, 3.0), _T((120, 30, 170), (255, 200, 255), "stripes", (0.3, 0))),
+    ((-1.2, 2.2, 0.0), (-0.4, 3.0, 1.6), _T((0, 150, 90), (255, 255, 255), "grid", (0.25, 0.05))),
+    ((-0.6, -3.0, 0.0), (0.2, -2.4, 1.0), _T((210, 20, 40), (255, 240, 200), "checker", 0.25)),
+    ((1.5, -0.8, 2.3), (2.1, 0.2, 3.0), _T((0, 200, 230), (0, 50, 80), "stripes", (0.15, 30.0))),
+    ((3.4, -2.6, 0.0), (4.0, -1.6, 2.0), _T((255, 255, 255), (0, 0, 0), "blobs", (0.2, 7.7))),
+    ((-3.0, -0.9, 0.0), (-2.4, 0.3, 1.4), _T((240, 90, 140), (30, 30, 90), "dots", (0.3, 0.1))),
 ]
 # Brightness of a face by (normal axis, min/max side), the same for walls and objects: a fixed
 # "key light" so that the faces of a box differ, without shadows.
@@ -229,7 +243,8 @@ def scene_description() -> dict:
 def intrinsics(width: int = 640, height: int = 480) -> dict:
     """7-Scenes Kinect intrinsics scaled to width x height."""
     sx, sy = width / KINECT["width"], height / KINECT["height"]
-    return dict(fx=KINECT["fx"] * sx, fy=KINECT["fy"] * sy, cx=KINECT["cx"] * sx, cy=KINECT["cy"] * sy)
+    return dict(fx=KINECT["fx"] * sx, fy=KINECT["fy"] * sy,
+                cx=KINECT["cx"] * sx, cy=KINECT["cy"] * sy)
 
 
 _RAY_CACHE: dict = {}
@@ -325,6 +340,26 @@ def _worker_init():
     cv2.setNumThreads(1)     # one frame per process: threads inside would only contend
 
 
+def _exists(out):
+    return ConfigError(f"synth: {out} exists (pass overwrite=True / --overwrite to replace it)")
+
+
+def _move_into_place(tmp: Path, out: Path):
+    """Rename the finished render to ``out``; an old ``out`` is set aside first, deleted after."""
+    if not out.exists():
+        os.replace(tmp, out)
+        return
+    old = Path(tempfile.mkdtemp(prefix=out.name + ".old-", dir=out.parent))
+    os.replace(out, old / out.name)
+    try:
+        os.replace(tmp, out)
+    except BaseException:
+        os.replace(old / out.name, out)
+        old.rmdir()
+        raise
+    shutil.rmtree(old)
+
+
 def _frame_counts(frames_per_sequence):
     counts = dict(DEFAULT_FRAMES)
     if isinstance(frames_per_sequence, int):
@@ -346,11 +381,12 @@ def render_scene(out_dir, seed: int = 0, train_sequences: int = 4, test_sequence
     """Render the synthetic room as a 7-Scenes scene folder at ``out_dir``; returns a summary.
 
     ``frames_per_sequence``: an int for every sequence or a dict by kind (default train 300, test
-    200, spin 360).  Sequences are numbered train first, then test, then spin (seq-01, ...); the spin
-    sequence is listed in no split file unless ``spin_split`` is 'train' or 'test'.  Rendering goes
-    to ``<out_dir>.tmp-XXXX`` beside it and is renamed into place only when complete; an existing
-    ``out_dir`` is replaced only with ``overwrite=True``.  ``progress(done, total)`` is called after
-    each frame; an exception raised there (or anywhere) aborts and removes the partial render.
+    200, spin 360).  Sequences are numbered train first, then test, then spin (seq-01, ...); the
+    spin sequence is listed in no split file unless ``spin_split`` is 'train' or 'test'.
+    Rendering goes to ``<out_dir>.tmp-XXXX`` beside it and is renamed into place only when
+    complete; an existing ``out_dir`` is replaced only with ``overwrite=True``.
+    ``progress(done, total)`` is called after each frame; an exception raised there (or anywhere)
+    aborts and removes the partial render.
     """
     t0 = time.perf_counter()
     out = Path(out_dir)
@@ -358,10 +394,11 @@ def render_scene(out_dir, seed: int = 0, train_sequences: int = 4, test_sequence
     if spin_split not in (None, "train", "test"):
         raise ConfigError(f"synth: spin_split must be None, 'train' or 'test' (got {spin_split!r})")
     if train_sequences < 1 or test_sequences < 0 or width < 1 or height < 1:
-        raise ConfigError("synth: need train_sequences >= 1, test_sequences >= 0 and a positive size")
+        raise ConfigError("synth: need train_sequences >= 1, test_sequences >= 0, a positive size")
     if out.exists() and not overwrite:
-        raise ConfigError(f"synth: {out} exists (pass overwrite=True / --overwrite to replace it)")
-    seqs = [("train", i) for i in range(train_sequences)] + [("test", i) for i in range(test_sequences)]
+        raise _exists(out)
+    seqs = ([("train", i) for i in range(train_sequences)]
+            + [("test", i) for i in range(test_sequences)])
     if include_spin:
         seqs.append(("spin", 0))
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -410,13 +447,9 @@ def render_scene(out_dir, seed: int = 0, train_sequences: int = 4, test_sequence
             "frames": total,
         }
         (tmp / "scene.json").write_text(json.dumps(summary, indent=2) + "\n")
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=out.name + ".old-", dir=out.parent))
-            os.replace(out, old / out.name)
-            os.replace(tmp, out)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, out)
+        if out.exists() and not overwrite:      # appeared while rendering
+            raise _exists(out)
+        _move_into_place(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

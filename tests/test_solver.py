@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from posenet_euler import get_solver, log
-from posenet_euler.caffe import caffe_pb2, read_solverstate, read_solver_param
+from posenet_euler.caffe import read_solverstate, read_solver_param
 from posenet_euler.errors import SolverError
 from posenet_euler.solver import SOLVERS, SolverAction, learning_rate
 from posenet_euler.solver.signals import SignalHandler
@@ -281,7 +281,8 @@ def test_nan_loss_stops_with_the_iteration_and_blob(tmp_path):
     path = make_case(tmp_path, 'base_lr: 0.01 lr_policy: "fixed" max_iter: 6 snapshot: 1\n',
                      nan_row=9)
     s = get_solver(path)
-    with pytest.raises(SolverError, match=r"Iteration 2: the loss is nan \(loss blob 'loss' = nan\)"):
+    nan = r"Iteration 2: the loss is nan \(loss blob 'loss' = nan\)"
+    with pytest.raises(SolverError, match=nan):
         s.solve()
     good = tmp_path / "solver_iter_2.solverstate"
     assert s.iter == 2 and good.exists() and not (tmp_path / "solver_iter_3.solverstate").exists()

@@ -33,11 +33,21 @@ SNAPSHOTS = [("sgd_step", "sgd_step", "sgd_step_iter_3.solverstate"),
 
 @pytest.fixture(autouse=True)
 def one_thread():
+    """One thread, and the im2col + GEMM convolution (Caffe's own algorithm) instead of oneDNN's.
+
+    RMSProp divides by √H, which is tiny for weights the data barely reaches, so it amplifies the
+    last-bit differences of the convolution's summation order from step to step: with oneDNN the
+    rmsprop case ends 0.9e-5 to 1.2e-5 from Caffe depending on the thread count, with im2col + GEMM
+    at 8e-7 whatever the threads (every other case is below 3e-7 either way).
+    """
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     buf = io.StringIO()
     log.set_stream(buf)
+    mkldnn = torch.backends.mkldnn.enabled
+    torch.backends.mkldnn.enabled = False
     yield buf
+    torch.backends.mkldnn.enabled = mkldnn
     log.set_stream(None)
     torch.set_num_threads(threads)
 
@@ -108,7 +118,8 @@ def test_caffe_snapshot_restores_and_continues(golden_dir, golden, case, ref_cas
     s = make_solver(golden_dir, case, tmp_path)
     s.restore(golden_dir / "solvers" / state)
     ref = golden[ref_case]
-    assert s.iter == 3 and s.current_step == read_solverstate(golden_dir / "solvers" / state).current_step
+    caffe_state = read_solverstate(golden_dir / "solvers" / state)
+    assert s.iter == 3 and s.current_step == caffe_state.current_step
     assert param_err(s, ref["params"][3]) == 0
     # Caffe's uninterrupted run had read 3 * iter_size batches; a resumed Caffe run starts at row 0.
     s.skip_batches(3 * s.param.iter_size)
@@ -185,6 +196,7 @@ def test_log_matches_caffe(golden_dir, tmp_path, monkeypatch, one_thread):
     ours = _messages(one_thread.getvalue())
     theirs = _messages((golden_dir / "solvers" / f"{case}.caffe_train.log").read_text())
     theirs = theirs[: len(theirs) - 1]   # caffe.cpp's own final "Optimization Done."
+    assert len(theirs) == 38 and theirs[-1] == "Optimization Done."   # 6 iterations x 5 + 8
     assert [_NUM.sub("#", m) for m in ours] == [_NUM.sub("#", m) for m in theirs]
     for a, b in zip(ours, theirs):
         for x, y in zip(_NUM.findall(a), _NUM.findall(b)):

@@ -46,8 +46,9 @@ def run(args) -> int:
                      include_spin=args.spin,
                      spin_split=None if args.spin_split == "none" else args.spin_split,
                      overwrite=args.overwrite, progress=progress)
-    extra = len(s["sequences"]) - s["train_sequences"] - s["test_sequences"]
-    print(f"Rendered {s['frames']} frames ({s['train_sequences']} train / {s['test_sequences']} test "
-          f"sequences{f', {extra} unlisted' if extra else ''}) to {s['out_dir']} "
-          f"in {s['seconds']:.1f}s")
+    n_train, n_test = s["train_sequences"], s["test_sequences"]
+    extra = len(s["sequences"]) - n_train - n_test
+    unlisted = f", {extra} unlisted" if extra else ""
+    print(f"Rendered {s['frames']} frames ({n_train} train / {n_test} test sequences{unlisted}) "
+          f"to {s['out_dir']} in {s['seconds']:.1f}s")
     return 0

@@ -65,27 +65,27 @@ def _device_flag(args, param) -> str | None:
 
 
 class Progress:
-    """A log line at most every ``seconds`` of wall time, after an iteration."""
+    """A log line at most every ``seconds`` of wall time: iteration, loss, lr, speed, time left."""
 
     def __init__(self, seconds: float, max_iter: int):
         self.seconds, self.max_iter = seconds, max_iter
-        self.t0 = self.last = time.perf_counter()
-        self.iter0 = None
+        self.start = None   # (wall time, iteration) at the first completed iteration
 
     def __call__(self, solver) -> None:
         now = time.perf_counter()
-        if self.iter0 is None:
-            self.iter0, self.t0 = solver.iter - 1, now
-        if self.seconds <= 0 or now - self.last < self.seconds:
+        if self.start is None:
+            self.start = self.last = now, solver.iter
             return
-        self.last = now
-        done = solver.iter - self.iter0
-        speed = done / max(now - self.t0, 1e-9)
-        left = max(self.max_iter - solver.iter, 0) / speed if speed > 0 else float("inf")
+        if self.seconds <= 0 or now - self.last[0] < self.seconds:
+            return
+        self.last = now, solver.iter
+        speed = (solver.iter - self.start[1]) / max(now - self.start[0], 1e-9)
+        left = max(self.max_iter - solver.iter, 0) / speed if speed > 0 else None
         pct = 100.0 * solver.iter / self.max_iter if self.max_iter else 100.0
-        eta = time.strftime("%H:%M:%S", time.gmtime(left)) if left != float("inf") else "?"
-        log.info(f"Progress: iteration {solver.iter}/{self.max_iter} ({pct:.1f}%), loss = "
-                 f"{log.fmt(solver.smoothed_loss)}, lr = {log.fmt(solver.learning_rate)}, "
+        eta = time.strftime("%H:%M:%S", time.gmtime(left)) if left is not None else "?"
+        # No "name = value" pairs: Caffe's parse_log.py would read them as the log's lr / loss.
+        log.info(f"Progress: iteration {solver.iter}/{self.max_iter} ({pct:.1f}%), loss "
+                 f"{log.fmt(solver.smoothed_loss)}, lr {log.fmt(solver.learning_rate)}, "
                  f"{speed:.3g} iter/s, about {eta} left")
 
 

@@ -141,8 +141,10 @@ class Progress:
 
 # -- worker side --------------------------------------------------------------------------------
 
-def _die_with_parent(parent: int) -> None:
-    """Pool workers must not outlive a build killed with SIGKILL (they would hold the tmp folder)."""
+def _die_with_parent() -> None:
+    """Pool workers must not outlive a build killed with SIGKILL. Their parent is the forkserver
+    (which exits when the build dies) or, with spawn, the build itself."""
+    parent = os.getppid()
     try:
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, signal.SIGKILL)          # PR_SET_PDEATHSIG
@@ -158,9 +160,9 @@ def _die_with_parent(parent: int) -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
-def _worker_init(parent: int) -> None:
+def _worker_init() -> None:
     cv2.setNumThreads(1)
-    _die_with_parent(parent)
+    _die_with_parent()
 
 
 def _process_chunk(task):
@@ -199,35 +201,46 @@ def _process_chunk(task):
 
 # -- main side ----------------------------------------------------------------------------------
 
-def _pool(workers: int):
-    method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-    return mp.get_context(method).Pool(workers, initializer=_worker_init, initargs=(os.getpid(),))
+def make_pool(workers: int):
+    """A process pool for decode/resize, or None for ``workers <= 1`` (work in this process).
 
-
-def _results(tasks, workers: int):
-    """Chunk results in task order; at most ~2 chunks per worker in flight."""
+    forkserver: children are forked from a clean single-threaded server, never from a process that
+    may hold OpenCV / torch thread pools; the server preloads this module once.
+    """
     if workers <= 1:
+        return None
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload([__name__])
+    else:
+        ctx = mp.get_context("spawn")
+    return ctx.Pool(workers, initializer=_worker_init)
+
+
+def close_pool(pool) -> None:
+    if pool is not None:
+        pool.terminate()
+        pool.join()
+
+
+def _results(tasks, pool, workers: int):
+    """Chunk results in task order; at most ~2 chunks per worker in flight."""
+    if pool is None:
         for t in tasks:
             yield _process_chunk(t)
         return
-    pool = _pool(workers)
-    try:
-        window = collections.deque()
-        it = iter(tasks)
+    window = collections.deque()
+    it = iter(tasks)
+    for t in it:
+        window.append(pool.apply_async(_process_chunk, (t,)))
+        if len(window) >= 2 * workers + 1:
+            break
+    while window:
+        res = window.popleft().get()
         for t in it:
             window.append(pool.apply_async(_process_chunk, (t,)))
-            if len(window) >= 2 * workers + 1:
-                break
-        while window:
-            res = window.popleft().get()
-            for t in it:
-                window.append(pool.apply_async(_process_chunk, (t,)))
-                break
-            yield res
-        pool.close()
-    finally:
-        pool.terminate()
-        pool.join()
+            break
+        yield res
 
 
 def _put_chunk(env, start: int, values: list[bytes]) -> None:
@@ -248,8 +261,10 @@ def _put_chunk(env, start: int, values: list[bytes]) -> None:
 
 
 def write_split(path: Path, frames: list[Frame], opts: BuildOptions, *, shuffle: bool,
-                want_mean: bool, frames_txt: Path | None = None, label: str = "") -> dict:
-    """Write one LMDB. Returns {'count', 'shape', 'mean' (or None), 'order'}."""
+                want_mean: bool, frames_txt: Path | None = None, label: str = "",
+                pool=None) -> dict:
+    """Write one LMDB (decoding in ``pool`` when given). Returns {'count', 'shape', 'mean' (or
+    None), 'order'}."""
     order = (np.random.default_rng(opts.seed).permutation(len(frames)) if shuffle
              else np.arange(len(frames)))
     vecs = [_labels.label_vector(f.position, f.quat, opts.layout).tolist() for f in frames]
@@ -262,7 +277,7 @@ def write_split(path: Path, frames: list[Frame], opts: BuildOptions, *, shuffle:
     total, shape, written = None, None, 0
     ftxt = open(frames_txt, "w") if frames_txt else None
     try:
-        for values, part, shapes in _results(tasks, int(opts.workers)):
+        for values, part, shapes in _results(tasks, pool, int(opts.workers)):
             for j, s in enumerate(shapes):
                 if shape is None:
                     shape = s
@@ -375,7 +390,11 @@ def build_scene(scene: Scene, out, opts: BuildOptions | None = None, command: st
     clean_stale(target)
     tmp = target.with_name(f"{target.name}.tmp-{os.getpid()}")
     tmp.mkdir()
+    pool = None
     try:
+        n_chunks = sum(-(-len(f) // opts.chunk) for f in scene.frames.values())
+        if n_chunks > 2:          # a pool costs ~0.5 s to start; tiny scenes are done sooner
+            pool = make_pool(int(opts.workers))
         splits = {}
         shape = None
         for split in ("train", "test"):
@@ -384,7 +403,7 @@ def build_scene(scene: Scene, out, opts: BuildOptions | None = None, command: st
             res = write_split(tmp / f"{split}_lmdb", scene.frames[split], opts,
                               shuffle=(split == "train"), want_mean=(split == "train"),
                               frames_txt=tmp / f"{split}_frames.txt",
-                              label=f"{scene.name} {split}")
+                              label=f"{scene.name} {split}", pool=pool)
             if split == "train" and res["mean"] is not None:
                 write_mean(tmp / "mean.binaryproto", res["mean"])
                 shape = res["shape"]
@@ -415,8 +434,11 @@ def build_scene(scene: Scene, out, opts: BuildOptions | None = None, command: st
             "splits": splits,
         }
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+        close_pool(pool)
+        pool = None
         _commit(tmp, target)
     except BaseException:
+        close_pool(pool)
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return manifest

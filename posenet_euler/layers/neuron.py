@@ -26,9 +26,11 @@ class ReLULayer(_Neuron):
         return [bottom_shapes[0]]
 
     def forward(self, x):
+        # torch.relu / leaky_relu keep NaN like Caffe's std::max, and their gradient at exactly 0
+        # (0, resp. negative_slope) is Caffe's (bottom > 0) + slope * (bottom <= 0).
         if self.negative_slope == 0.0:
-            return torch.where(x > 0, x, torch.zeros((), dtype=x.dtype, device=x.device))
-        return torch.where(x > 0, x, x * self.negative_slope)
+            return torch.relu(x)
+        return F.leaky_relu(x, self.negative_slope)
 
 
 @register("PReLU")

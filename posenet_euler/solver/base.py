@@ -112,7 +112,7 @@ class Solver:
         p = self.param
         start_iter, stop_iter = self.iter, self.iter + int(iters)
         self.losses, self.smoothed_loss, self.learning_rate = [], 0.0, 0.0
-        self._timer = time.perf_counter()
+        self._timer, self._iterations_last = time.perf_counter(), self.iter
         while self.iter < stop_iter:
             self._clear_diffs()
             if (p.test_interval and self.iter % p.test_interval == 0
@@ -313,7 +313,8 @@ class Solver:
         if len(state.history) != len(self.history):
             raise SolverError(
                 f"{state_file}: incorrect length of history blobs: the file has "
-                f"{len(state.history)}, a {self.TYPE} solver keeps {len(self.history)} for this net "
+                f"{len(state.history)}, a {self.TYPE} solver keeps {len(self.history)} for this "
+                f"net "
                 f"({len(self.params)} learnable parameters x {self.HISTORY_COPIES})")
         log.info(f"{self.TYPE}Solver: restoring history")
         with torch.no_grad():
@@ -334,6 +335,10 @@ class Solver:
         forwards = [int(n) for n in info.get("forwards", [])]
         nets = [self.net, *self.test_nets]
         for i, (net, n) in enumerate(zip(nets, forwards)):
+            if n < self._forwards[i]:
+                log.warning(f"net #{i} has already read {self._forwards[i]} batches, more than the "
+                            f"{n} of the snapshot: its data layers cannot go back; restore into a "
+                            f"fresh solver for an exact resume")
             _snap.skip_batches(net, n - self._forwards[i])
             self._forwards[i] = max(self._forwards[i], n)
         if "rng" in info:

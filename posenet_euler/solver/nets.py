@@ -33,8 +33,10 @@ def resolve(path: str, source: str | None, what: str) -> Path:
     p = Path(path)
     if p.exists():
         return p
+    if p.is_absolute():
+        raise SolverError(f"{what} '{path}' not found")
     tried = [f"{Path.cwd() / p} (the working directory, as Caffe)"]
-    if not p.is_absolute() and source:
+    if source:
         alt = Path(source).resolve().parent / p
         if alt.exists():
             return alt

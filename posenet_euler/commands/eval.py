@@ -1,0 +1,64 @@
+"""``posenet-euler eval``: every test frame once → median / mean errors, per_frame.csv, plots."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import ConfigError
+
+
+def register(sub):
+    p = sub.add_parser(
+        "eval", help="pose errors of a trained model over every frame of a test LMDB",
+        description="Run a TEST net over every frame of a test LMDB once (centre crop, mean "
+                    "subtraction), print the median and mean position and orientation errors, and "
+                    "write per_frame.csv, summary.json and plots.")
+    p.add_argument("--model", required=True,
+                   help="deploy prototxt (Input 'data'); a train_val net also works")
+    p.add_argument("--weights", required=True, help="trained .caffemodel (or .caffemodel.h5)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--lmdb", help="the test LMDB folder")
+    src.add_argument("--scene", help="scene name: <data>/lmdb/<scene>/test_lmdb and its mean")
+    p.add_argument("--data", default=None,
+                   help="data folder for --scene (default: $POSENET_EULER_DATA or ./data)")
+    p.add_argument("--label", choices=("euler", "quaternion", "posenet7"), default=None,
+                   help="label layout (default: the manifest's; inferred from the label size "
+                        "without one)")
+    p.add_argument("--mean", default=None,
+                   help="mean image .binaryproto (default: the one beside the LMDB)")
+    p.add_argument("--no-mean", action="store_true", help="subtract no mean image")
+    p.add_argument("--out", default=None, help="output folder (default: the weights' folder)")
+    p.add_argument("--batch", type=int, default=32, help="frames per forward pass (default 32)")
+    p.add_argument("--gpu", nargs="?", const="0", default=None,
+                   help="run on a GPU (optionally its id; default: CPU)")
+    p.add_argument("--xyz-blob", default=None,
+                   help="position output blob (default: the last head's InnerProduct '*xyz*')")
+    p.add_argument("--rot-blob", default=None,
+                   help="orientation output blob (default: the last head's '*rot*', '*euler*', "
+                        "'*wpqr*' or '*quat*')")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.set_defaults(func=run, _parser=p)
+    return p
+
+
+def run(args) -> int:
+    from .. import evaluate
+    from ..devices import select_device
+
+    if args.mean and args.no_mean:
+        raise ConfigError("give --mean or --no-mean, not both")
+    if args.scene:
+        from ..data.scenes import data_root
+        lmdb = data_root(args.data) / "lmdb" / args.scene / "test_lmdb"
+    else:
+        lmdb = Path(args.lmdb)
+    device = select_device(args.gpu)
+    res = evaluate.evaluate(args.model, args.weights, lmdb, label=args.label, mean=args.mean,
+                            no_mean=args.no_mean, batch=args.batch, device=device,
+                            xyz_blob=args.xyz_blob, rot_blob=args.rot_blob)
+    out = Path(args.out) if args.out else Path(args.weights.split(",")[0]).resolve().parent
+    evaluate.write_results(res, out, plots=not args.no_plots)
+    for line in evaluate.summary_lines(res.summary):
+        print(line)
+    print(f"{res.summary['frames']} frames; wrote {out / 'per_frame.csv'}, "
+          f"{out / 'summary.json'}" + ("" if args.no_plots else " and plots"))
+    return 0

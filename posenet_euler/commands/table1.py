@@ -1,0 +1,32 @@
+"""``posenet-euler table1``: the paper's Table 1 beside ours, printed and written to runs/table1.md."""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def register(sub):
+    p = sub.add_parser(
+        "table1", help="the paper's Table 1 beside our results (Markdown)",
+        description="Print the paper's Table 1 (PoseNet and Euler, median and mean) beside the "
+                    "summary.json of every run in runs/<scene>/<model>/, with ours − paper, and "
+                    "write it to runs/table1.md.")
+    p.add_argument("--runs", default="runs", help="runs folder (default: runs)")
+    p.add_argument("--paper", default=None,
+                   help="the paper's numbers (default: caffe_models/paper_table1.csv)")
+    p.add_argument("--out", default=None, help="Markdown file to write (default: <runs>/table1.md)")
+    p.add_argument("--no-write", action="store_true", help="print only")
+    p.set_defaults(func=run, _parser=p)
+    return p
+
+
+def run(args) -> int:
+    from .. import table1
+    from ..evaluate import write_text_atomic
+
+    text = table1.build_table(args.runs, table1.load_paper(args.paper))
+    print(text, end="")
+    if not args.no_write:
+        out = Path(args.out) if args.out else Path(args.runs) / "table1.md"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(out, text)
+    return 0

@@ -1,0 +1,86 @@
+"""posenet_euler.plots: training-log parsing (Caffe's and ours) and the PNG figures."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from posenet_euler import plots
+from posenet_euler.cli import main
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+OUR_LOG = """\
+I20261212 09:00:00.000001  4242 base.py:212] Iteration 0 (0 iter/s, 0.01s/20 iters), loss = 9.5
+I20261212 09:00:00.000002  4242 base.py:226]     Train net output #0: loss1_rot = 4 (* 0.3 = 1.2 loss)
+I20261212 09:00:00.000003  4242 base.py:226]     Train net output #1: loss3_xyz = 2.5 (* 1 = 2.5 loss)
+I20261212 09:00:00.000004  4242 sgd.py:55] Iteration 0, lr = 0.001
+I20261212 09:00:01.000000  4242 base.py:237] Iteration 20, Testing net (#0)
+I20261212 09:00:01.000001  4242 base.py:226]     Test net output #0: loss3_xyz = 1.75 (* 1 = 1.75 loss)
+I20261212 09:00:01.000005  4242 base.py:212] Iteration 20 (12.5 iter/s, 1.6s/20 iters), loss = -nan
+I20261212 09:00:01.000006  4242 base.py:226]     Train net output #0: loss1_rot = 3e-1 (* 0.3 = 0.09 loss)
+I20261212 09:00:01.000007  4242 base.py:163] Iteration 40, loss = 1.25
+"""
+
+
+def test_parse_caffe_golden_log(golden_dir):
+    lg = plots.parse_training_log(golden_dir / "solvers" / "sgd_step.caffe_train.log")
+    assert lg.iterations == [0, 1, 2, 3, 4, 5]
+    assert lg.loss == [5.52445, 2.81578, 3.13384, 2.13749, 2.56147, 2.73889]
+    assert sorted(lg.train_outputs) == ["loss_euler", "loss_xyz"]
+    assert lg.train_outputs["loss_xyz"] == ([0, 1, 2, 3, 4, 5],
+                                            [1.98683, 1.62464, 2.54547, 1.2663, 1.13424, 1.55977])
+    assert lg.lr[2] == 0.005
+    assert lg.final == (6, 2.73263)
+    assert lg.test_outputs == {}
+
+
+def test_parse_our_log_with_tests_and_nan():
+    lg = plots.parse_training_log(OUR_LOG.splitlines(True))
+    assert lg.iterations == [0, 20]
+    assert lg.loss[0] == 9.5 and np.isnan(lg.loss[1])
+    assert lg.train_outputs["loss1_rot"] == ([0, 20], [4.0, 0.3])
+    assert lg.test_outputs == {"loss3_xyz": ([20], [1.75])}
+    assert lg.lr == {0: 0.001} and lg.final == (40, 1.25)
+
+
+def test_plot_log_command_on_golden_log(golden_dir, tmp_path, capsys):
+    log = golden_dir / "solvers" / "sgd_step.caffe_train.log"
+    out = tmp_path / "fig2.png"
+    assert main(["plot-log", str(log), "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == PNG
+    assert "6 iterations (0..5)" in capsys.readouterr().out
+    # Several logs: one panel each (Fig. 2 has eight).
+    mine = tmp_path / "chess" / "posenet_euler" / "train.log"
+    mine.parent.mkdir(parents=True)
+    mine.write_text(OUR_LOG)
+    assert plots.log_title(mine) == "chess/posenet_euler"
+    assert main(["plot-log", str(mine), str(log), "--out", str(tmp_path / "both.png")]) == 0
+    assert (tmp_path / "both.png").read_bytes()[:8] == PNG
+    assert main(["plot-log", str(mine)]) == 0          # default: beside the log
+    assert (mine.parent / "train.loss.png").read_bytes()[:8] == PNG
+    assert main(["plot-log", str(tmp_path / "missing.log")]) == 2
+
+
+def test_evaluation_figures(tmp_path):
+    rng = np.random.default_rng(0)
+    pos = np.abs(rng.normal(size=50))
+    ori = np.abs(rng.normal(scale=10, size=50))
+    xyz = np.cumsum(rng.normal(size=(50, 3)), 0)
+    images = [f"seq-0{1 + (i >= 20) + (i >= 35)}/frame-{i:06d}.color.png" for i in range(50)]
+    starts = plots.sequence_starts(images)
+    assert starts == [20, 35] and plots.sequence_starts(["a.png", "b.png"]) == []
+    for f, args in ((plots.plot_errors_per_frame, (pos, ori)), (plots.plot_error_cdf, (pos, ori)),
+                    (plots.plot_trajectory, (xyz, xyz + 0.1))):
+        kw = {} if f is plots.plot_error_cdf else {"starts": starts}
+        p = f(*args, tmp_path / f"{f.__name__}.png", **kw)
+        assert p.read_bytes()[:8] == PNG
+    assert sorted(x.name for x in tmp_path.iterdir()) == sorted(
+        f"{n}.png" for n in ("plot_errors_per_frame", "plot_error_cdf", "plot_trajectory"))
+
+
+def test_plot_of_an_empty_log(tmp_path):
+    lg = plots.parse_training_log(["nothing here\n"])
+    assert lg.iterations == [] and lg.final is None
+    assert plots.plot_training_logs([("empty", lg)], tmp_path / "e.png").is_file()
+    with pytest.raises(FileNotFoundError):
+        plots.parse_training_log(tmp_path / "nope.log")

@@ -1,0 +1,107 @@
+"""posenet_euler.table1, caffe_models/paper_table1.csv and ``posenet-euler table1``."""
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from posenet_euler import table1
+from posenet_euler.cli import main
+
+REPO = Path(__file__).resolve().parent.parent
+PAPER_TEXT = REPO.parent / "shared" / "paper" / "000_a36a740125e44cd7.txt"
+SCENES = ["King's College", "Chess", "Fire", "Heads", "Office", "Pumpkin", "RedKitchen", "Stairs"]
+FOLDERS = ["cambridge/KingsCollege", "7scenes/chess", "7scenes/fire", "7scenes/heads",
+           "7scenes/office", "7scenes/pumpkin", "7scenes/redkitchen", "7scenes/stairs"]
+
+
+def _rows(text: str) -> list[list[str]]:
+    return [[c.strip() for c in line.strip().strip("|").split("|")]
+            for line in text.splitlines() if line.startswith("| ") and "---" not in line]
+
+
+def _summary(path: Path, **kw):
+    path.mkdir(parents=True, exist_ok=True)
+    s = {"frames": 200, "median_position_m": 0.5, "mean_position_m": 0.75,
+         "median_orientation_deg": 6.0, "mean_orientation_deg": 9.5, "label_layout": "euler"}
+    s.update(kw)
+    (path / "summary.json").write_text(json.dumps(s))
+
+
+def test_paper_csv_rows_and_mapping():
+    paper = table1.load_paper()
+    assert [r.scene for r in paper.rows] == SCENES
+    assert [r.folder for r in paper.rows] == FOLDERS
+    assert paper.source.startswith("Fang & Hu, Table 1")
+    assert any("3.84" in n and "7.68" in n for n in paper.notes)
+    chess = paper.rows[1]
+    assert (chess.train_frames, chess.test_frames) == ("4000", "2000")
+    assert chess.cell("posenet", "median") == "0.32 m, 8.12°"
+    assert chess.cell("euler", "mean") == "0.6208 m, 7.7281°"
+    assert paper.rows[2].values["posenet_median_ori_deg"] == "14.4"     # kept as printed
+
+
+def test_paper_csv_matches_the_paper_text():
+    if not PAPER_TEXT.is_file():
+        pytest.skip(f"paper text not at {PAPER_TEXT}")
+    printed = {}
+    for line in PAPER_TEXT.read_text(encoding="utf-8").splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 7 and cells[0] in SCENES:
+            nums = [re.findall(r"[\d.]+", c) for c in cells[1:]]
+            printed[cells[0]] = [cells[1], cells[2]] + [n for pair in nums[2:] for n in pair]
+    assert set(printed) == set(SCENES)
+    order = ["posenet_median_pos_m", "posenet_median_ori_deg", "euler_median_pos_m",
+             "euler_median_ori_deg", "posenet_mean_pos_m", "posenet_mean_ori_deg",
+             "euler_mean_pos_m", "euler_mean_ori_deg"]
+    for r in table1.load_paper().rows:
+        assert [r.train_frames, r.test_frames] + [r.values[k] for k in order] == printed[r.scene]
+
+
+@pytest.mark.parametrize("make", [False, True])
+def test_empty_or_missing_runs_prints_paper_and_no_data(tmp_path, capsys, make):
+    runs = tmp_path / "runs"
+    if make:
+        runs.mkdir()
+    assert main(["table1", "--runs", str(runs)]) == 0
+    out = capsys.readouterr().out
+    rows = _rows(out)
+    assert rows[0][0] == "Scene"
+    body = rows[1:]
+    assert [r[0] for r in body] == [s for s in SCENES for _ in range(2)]
+    assert all(r[5] == "no data" and r[8] == "no data" for r in body)
+    assert "0.32 m, 8.12°" in out and "0.5623 m, 5.8011°" in out
+    assert (runs / "table1.md").read_text() == out
+
+
+def test_runs_beside_the_paper_with_differences(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    _summary(runs / "chess" / "posenet_euler", frames=2000)
+    _summary(runs / "chess" / "posenet_quaternion", median_position_m=0.30)
+    _summary(runs / "chess" / "mean_pose_baseline", median_position_m=1.5)
+    _summary(runs / "synthetic" / "posenet_euler_small")
+    (runs / "synthetic" / "not_a_run").mkdir()
+    (runs / "fire" / "posenet_euler").mkdir(parents=True)
+    (runs / "fire" / "posenet_euler" / "summary.json").write_text("{not json")
+    assert main(["table1", "--runs", str(runs), "--no-write"]) == 0
+    cap = capsys.readouterr()
+    rows = {(r[0], r[1], r[2]): r for r in _rows(cap.out)[1:]}
+    eul = rows[("Chess", "Euler", "posenet_euler")]
+    assert eul[3] == "2000 / 2000"
+    assert eul[4:7] == ["0.5623 m, 5.8011°", "0.5000 m, 6.0000°", "-0.0623 m, +0.1989°"]
+    assert eul[7:10] == ["0.6208 m, 7.7281°", "0.7500 m, 9.5000°", "+0.1292 m, +1.7719°"]
+    quat = rows[("Chess", "PoseNet (quaternion)", "posenet_quaternion")]
+    assert quat[6] == "-0.0200 m, -2.1200°"
+    base = rows[("Chess", "mean-pose baseline", "mean_pose_baseline")]
+    assert base[4] == "—" and base[5] == "1.5000 m, 6.0000°" and base[6] == "—"
+    syn = rows[("synthetic", "Euler", "posenet_euler_small")]
+    assert syn[3] == "— / 200" and syn[4] == "—" and syn[5] == "0.5000 m, 6.0000°"
+    assert syn[6] == "—"
+    assert list(rows)[-1][0] == "synthetic"        # extra scenes after the paper's
+    fire = rows[("Fire", "Euler", "posenet_euler")]
+    assert "unreadable" in fire[5] and fire[6] == "—"
+    assert ("Fire", "PoseNet (quaternion)", "—") in rows
+    assert "summary.json" in cap.err
+    assert not (runs / "table1.md").exists()
