@@ -167,3 +167,24 @@ def check_compatible(manifest_convention: EulerConvention, requested: EulerConve
             f" {manifest_convention.to_dict()}, but {requested.describe()} "
             f"{requested.to_dict()} was requested")
     return requested
+
+
+def from_manifest(manifest: dict, where: str = "manifest") -> EulerConvention | None:
+    """The convention of an LMDB manifest's Euler labels, None when it records none.
+
+    ``manifest["euler_convention"]`` is a :meth:`EulerConvention.to_dict` mapping; the free-text
+    form of earlier manifests ("ZYX intrinsic, degrees, camera-to-world, ...") is read as what that
+    build computed, :func:`for_dataset` of the manifest's ``dataset`` (Euler angles of the 7-Scenes
+    pose matrix, of the Cambridge quaternion as given).
+    """
+    v = manifest.get("euler_convention")
+    if v is None:
+        return None
+    if isinstance(v, dict):
+        return EulerConvention.from_dict(v, where=f"{where} euler_convention")
+    text = str(v).lower()
+    if not all(t in text for t in ("zyx", "intrinsic", "degree")):
+        raise ConfigError(f"{where}: euler_convention {v!r} is neither a mapping of "
+                          f"{', '.join(MANIFEST_KEYS)} nor the ZYX intrinsic degrees text of "
+                          f"earlier manifests")
+    return for_dataset(str(manifest.get("dataset", "7scenes")))

@@ -40,6 +40,11 @@ def _save(fig, path) -> Path:
     return path
 
 
+# Public names for other modules' figures (pose_report.py uses the underscored ones).
+new_figure = _figure
+save_figure = _save
+
+
 def _stat_lines(ax, values, unit: str) -> None:
     med, mean = float(np.median(values)), float(np.mean(values))
     ax.axhline(med, color="tab:green", lw=1, ls="--", label=f"median {med:.3g}{unit}")
@@ -232,5 +237,5 @@ def plot_training_logs(logs, path) -> Path:
     return _save(fig, path)
 
 
-__all__ = ["EVAL_PLOTS", "TrainingLog", "sequence_starts", "parse_training_log", "plot_training_logs", "log_title",
+__all__ = ["EVAL_PLOTS", "TrainingLog", "sequence_starts", "new_figure", "save_figure", "parse_training_log", "plot_training_logs", "log_title",
            "plot_errors_per_frame", "plot_error_cdf", "plot_trajectory", "evaluation_plots"]

@@ -145,11 +145,11 @@ def plot_histograms(angles, path, convention: EulerConvention = DEFAULT,
                     title: str | None = None, bins_deg: float = 5.0):
     """PNG histogram of the three label angles, one panel each; ``angles`` is (N, 3) or
     {label: (N, 3)} (e.g. per split, drawn over each other). Written atomically."""
-    from .plots import _figure, _save
+    from .plots import new_figure, save_figure
 
     sets = angles if isinstance(angles, dict) else {None: angles}
     names = convention.angle_names()
-    fig, axes = _figure(1, 3, size=(12.0, 3.6))
+    fig, axes = new_figure(1, 3, size=(12.0, 3.6))
     scale = 1.0 if convention.degrees else np.pi / 180.0
     middle = (0.0, 180.0) if convention.proper else (-90.0, 90.0)
     for k, ax in enumerate(axes[0]):
@@ -162,6 +162,6 @@ def plot_histograms(angles, path, convention: EulerConvention = DEFAULT,
         ax.set_xlabel(f"{names[k]} ({convention.seq[k]}) [{'deg' if convention.degrees else 'rad'}]")
         ax.set_ylabel("frames")
         if len(sets) > 1:
-            ax.legend(fontsize=8)
+            ax.legend(fontsize=8, loc="upper right")
     fig.suptitle(title or f"Euler labels: {convention.describe()}", fontsize=9)
-    return _save(fig, path)
+    return save_figure(fig, path)

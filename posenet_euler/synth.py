@@ -251,14 +251,14 @@ _RAY_CACHE: dict = {}
 
 
 def _camera_rays(width, height, k, w, h):
-    """Camera-frame ray directions (z = 1) through the pixel centres of a w x h internal image that
-    cv2.resize(INTER_LINEAR) maps onto width x height."""
+    """Camera-frame ray directions (x, y; z = 1) through the pixel centres of a w x h internal
+    image that cv2.resize(INTER_LINEAR) maps onto width x height."""
     key = (width, height, tuple(sorted(k.items())), w, h)
     if key not in _RAY_CACHE:
         u = (np.arange(w) + 0.5) * (width / w) - 0.5
         v = (np.arange(h) + 0.5) * (height / h) - 0.5
         uu, vv = np.meshgrid((u - k["cx"]) / k["fx"], (v - k["cy"]) / k["fy"])
-        _RAY_CACHE[key] = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], -1)
+        _RAY_CACHE[key] = uu.ravel().astype(np.float32), vv.ravel().astype(np.float32)
     return _RAY_CACHE[key]
 
 
@@ -270,15 +270,16 @@ def render_frame(pose, width: int = 640, height: int = 480, k: dict | None = Non
     pose = np.asarray(pose, float)
     k = k or intrinsics(width, height)
     w, h = max(1, round(width * scale)), max(1, round(height * scale))
-    rays = _camera_rays(width, height, k, w, h)
-    o = pose[:3, 3]
-    # Per-axis columns: numpy reductions over a length-3 last axis are several times slower.
-    d = [(rays @ pose[a, :3]).astype(np.float32) for a in range(3)]
+    ru, rv = _camera_rays(width, height, k, w, h)
+    # Per-axis float32 columns, no BLAS: numpy reductions over a length-3 last axis are several
+    # times slower, and a threaded BLAS would contend with the other render processes.
+    R = pose[:3, :3].astype(np.float32)
+    d = [ru * R[a, 0] + rv * R[a, 1] + R[a, 2] for a in range(3)]
     d = [np.where(np.abs(c) < 1e-12, np.float32(1e-12), c) for c in d]
     inv = [np.float32(1.0) / c for c in d]
     pos = [c > 0 for c in d]
+    o = [np.float32(c) for c in pose[:3, 3]]
     # Room: the camera is inside, so each ray leaves through the nearest exit plane.
-    o = [np.float32(c) for c in o]
     t_ex = [(np.where(pos[a], np.float32(ROOM_MAX[a] - o[a]), np.float32(ROOM_MIN[a] - o[a]))
              * inv[a]) for a in range(3)]
     best = np.minimum(np.minimum(t_ex[0], t_ex[1]), t_ex[2])

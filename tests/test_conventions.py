@@ -125,3 +125,18 @@ def test_for_dataset():
     assert for_dataset("cambridge").rotation == "world-to-camera"
     assert for_dataset("cambridge", rotation="camera-to-world") == DEFAULT
     assert for_dataset("7scenes", seq="xyz").seq == "xyz"
+
+
+def test_from_manifest():
+    from posenet_euler.conventions import from_manifest
+    assert from_manifest({"scene": "chess"}) is None
+    conv = EulerConvention("xyz", "world-to-camera")
+    assert from_manifest({"euler_convention": conv.to_dict()}) == conv
+    legacy = "ZYX intrinsic, degrees, camera-to-world, wrapped (-180,180]"
+    assert from_manifest({"dataset": "7scenes", "euler_convention": legacy}) == DEFAULT
+    assert from_manifest({"dataset": "cambridge", "euler_convention": legacy}) == \
+        for_dataset("cambridge")
+    with pytest.raises(ConfigError, match="m.json"):
+        from_manifest({"euler_convention": "XYZ extrinsic radians"}, where="m.json")
+    with pytest.raises(ConfigError, match="m.json euler_convention: .*lacks key"):
+        from_manifest({"euler_convention": {"euler_seq": "ZYX"}}, where="m.json")

@@ -7,10 +7,14 @@ copies/ufuncs, lmdb reads and cv2.imdecode release the GIL, so a few threads kee
 from __future__ import annotations
 
 import collections
+import sys
+import threading
 import time
 import weakref
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
+
+import numpy as np
 
 
 class Prefetcher:
@@ -62,3 +66,33 @@ class Prefetcher:
 
 def _shutdown(pool: ThreadPoolExecutor) -> None:
     pool.shutdown(wait=False, cancel_futures=True)
+
+
+class BufferPool:
+    """Recycles batch arrays once nobody else holds them.
+
+    A fresh 38 MB batch (64x3x224x224 float32) is a fresh mmap: zeroing its pages costs more than
+    the crop and mean subtraction themselves. The consumer gets the array wrapped by
+    ``torch.from_numpy`` (the tensor keeps a reference), so an array whose reference count is back
+    to the pool's own is no longer used anywhere and can be filled again.
+    """
+
+    def __init__(self, limit: int = 8):
+        self.limit = limit
+        self._arrays: list[np.ndarray] = []
+        self._lock = threading.Lock()
+
+    def get(self, shape, dtype=np.float32) -> np.ndarray:
+        shape = tuple(int(s) for s in shape)
+        dtype = np.dtype(dtype)
+        with self._lock:
+            for i in range(len(self._arrays)):
+                # references: the list, getrefcount's argument
+                if (sys.getrefcount(self._arrays[i]) <= 2 and self._arrays[i].shape == shape
+                        and self._arrays[i].dtype == dtype):
+                    arr = self._arrays[i]
+                    return arr
+            arr = np.empty(shape, dtype)
+            if len(self._arrays) < self.limit:
+                self._arrays.append(arr)
+            return arr

@@ -67,6 +67,10 @@ class DataTransformer:
             self._mv = mv.reshape(c, 1, 1)
         return (c, self.crop, self.crop) if self.crop else (c, h, w)
 
+    def output_shape(self, shape) -> tuple[int, int, int]:
+        c, h, w = (int(s) for s in shape)
+        return (c, self.crop, self.crop) if self.crop else (c, h, w)
+
     def offsets(self, n: int, shape, rng: np.random.Generator | None):
         """(mirror flags, h offsets, w offsets) for ``n`` items, in Caffe's draw order."""
         _, h, w = shape
@@ -88,30 +92,29 @@ class DataTransformer:
     # -- the transform -------------------------------------------------------------------------
     def transform_into(self, out: np.ndarray, img: np.ndarray, mirror: bool, h_off: int,
                        w_off: int) -> None:
-        """One item: ``out`` (C, h, w) float32 ← transformed ``img`` (C, H, W) uint8 or float32."""
+        """One item: ``out`` (C, h, w) float32 ← transformed ``img`` (C, H, W) uint8 or float32.
+
+        Cast-copy then subtract in place: two simple float32 loops run faster than one mixed
+        uint8 - float32 ufunc, and the result is the same float32 arithmetic as Caffe's.
+        """
         _, h, w = out.shape
         src = img[:, h_off:h_off + h, w_off:w_off + w]
+        if mirror:
+            src = src[:, :, ::-1]
+        out[...] = src
         if self.mean is not None:
             m = self.mean[:, h_off:h_off + h, w_off:w_off + w]
-            if mirror:
-                src, m = src[:, :, ::-1], m[:, :, ::-1]
-            np.subtract(src, m, out=out, dtype=np.float32)
-        else:
-            if mirror:
-                src = src[:, :, ::-1]
-            if self._mv is not None:
-                np.subtract(src, self._mv, out=out, dtype=np.float32)
-            else:
-                out[...] = src
+            out -= m[:, :, ::-1] if mirror else m
+        elif self._mv is not None:
+            out -= self._mv
 
     def transform_batch(self, images, rng: np.random.Generator | None = None,
                         out: np.ndarray | None = None) -> np.ndarray:
         """A list of (C, H, W) arrays of one size → float32 (N, C, h, w)."""
         n = len(images)
         shape = images[0].shape
-        oc, oh, ow = (shape[0], self.crop, self.crop) if self.crop else shape
         if out is None:
-            out = np.empty((n, oc, oh, ow), np.float32)
+            out = np.empty((n,) + self.output_shape(shape), np.float32)
         mir, ho, wo = self.offsets(n, shape, rng)
         for i, img in enumerate(images):
             self.transform_into(out[i], img, bool(mir[i]), int(ho[i]), int(wo[i]))

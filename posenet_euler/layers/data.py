@@ -23,7 +23,7 @@ from .. import log
 from ..caffe import caffe_pb2
 from ..errors import DataError
 from ..data.lmdb_reader import LmdbReader, datum_to_array, decode_flag, has_pixel_bytes, parse_datum
-from ..data.prefetch import Prefetcher
+from ..data.prefetch import BufferPool, Prefetcher
 from ..data.transform import DataTransformer
 from .base import Layer, register
 
@@ -51,6 +51,7 @@ class BatchSource:
         self.flag = flag
         self.seed, self.rank, self.skip = seed, rank, skip
         self.needs_rng = transformer.mirror or (transformer.crop and transformer.phase == "TRAIN")
+        self.buffers = BufferPool()
 
     def positions(self, b: int) -> np.ndarray:
         start = b * self.batch_size + self.skip
@@ -74,7 +75,8 @@ class BatchSource:
                 images.append(img)
                 datums.append(d)
         rng = np.random.default_rng([self.seed, self.rank, b]) if self.needs_rng else None
-        data = self.transformer.transform_batch(images, rng)
+        out = self.buffers.get((len(images),) + self.transformer.output_shape(images[0].shape))
+        data = self.transformer.transform_batch(images, rng, out)
         if self.label_mode is None:
             return data, None
         if self.label_mode == "label":

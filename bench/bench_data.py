@@ -1,0 +1,119 @@
+"""Data pipeline figures: LMDB build rate, raw cursor read rate, Data layer rate, data wait.
+
+``run()`` returns a dict of figures; ``python bench/bench_data.py [--images N] [--workers W]`` prints
+them as JSON. Targets: build >= 150 images/s for 640x480 PNGs on 2 cores; Data layer (TRAIN, crop 224
++ mean file, batch 64) >= 1000 images/s and >= half the raw cursor read rate of the same records.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+
+from posenet_euler.caffe import caffe_pb2  # noqa: E402
+from posenet_euler.data import lmdb_writer, scenes  # noqa: E402
+from posenet_euler.data.fixtures import make_7scenes  # noqa: E402
+from posenet_euler.data.lmdb_reader import open_env  # noqa: E402
+
+
+def _raw_read_rate(path: Path, min_seconds: float = 1.0) -> float:
+    """Cursor walk + Datum parse + uint8 view: what any reader of these records must pay."""
+    env = open_env(path)
+    n, t0 = 0, time.perf_counter()
+    while True:
+        with env.begin(buffers=True) as txn:
+            for _, buf in txn.cursor():
+                d = caffe_pb2.Datum()
+                d.ParseFromString(buf)
+                np.frombuffer(d.data, np.uint8).reshape(d.channels, d.height, d.width)
+                n += 1
+        dt = time.perf_counter() - t0
+        if dt >= min_seconds:
+            return n / dt
+
+
+def _data_layer_rate(out: Path, batch: int, crop: int, iters: int, step_seconds: float,
+                     seed: int = 0) -> dict:
+    from posenet_euler import Net
+
+    proto = (f'name: "bench" layer {{ name: "data" type: "Data" top: "data" top: "label" '
+             f'include {{ phase: TRAIN }} transform_param {{ crop_size: {crop} mirror: false '
+             f'mean_file: "{out / "mean.binaryproto"}" }} data_param {{ source: '
+             f'"{out / "train_lmdb"}" batch_size: {batch} backend: LMDB }} }}')
+    net = Net(proto, phase="TRAIN", seed=seed)
+    layer = net.layer_dict["data"]
+    for _ in range(2):                      # threads up, queue full
+        net.forward()
+    w0 = layer.wait_seconds
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        net.forward()
+        if step_seconds:
+            time.sleep(step_seconds)        # stands in for forward/backward of the model
+    dt = time.perf_counter() - t0
+    wait = layer.wait_seconds - w0
+    layer.close()
+    return {"images_per_s": iters * batch / dt, "wait_per_iter_ms": 1e3 * wait / iters}
+
+
+def run(images: int = 256, workers: int = 2, batch: int = 64, crop: int = 224, iters: int = 30,
+        step_ms: float = 50.0, root: str | None = None) -> dict:
+    tmp = tempfile.TemporaryDirectory(dir=root)
+    base = Path(tmp.name)
+    try:
+        src = make_7scenes(base / "scene", train=((1, images),), test=((2, 8),), size=(640, 480))
+        png_kb = np.mean([p.stat().st_size for p in (src / "seq-01").glob("*.png")]) / 1024
+        scene = scenes.load_scene(str(src))
+        out = base / "lmdb"
+        t0 = time.perf_counter()
+        lmdb_writer.build_scene(scene, out, lmdb_writer.BuildOptions(workers=workers,
+                                                                     progress=False))
+        build_s = time.perf_counter() - t0
+        n_frames = images + 8
+        raw = _raw_read_rate(out / "train_lmdb")
+        free = _data_layer_rate(out, batch, crop, iters, 0.0)
+        busy = _data_layer_rate(out, batch, crop, max(10, iters // 3), step_ms / 1e3)
+        return {
+            "cpu_count": os.cpu_count(),
+            "build_workers": workers,
+            "build_images": n_frames,
+            "source_png_kb": round(float(png_kb), 1),
+            "lmdb_build_images_per_s": round(n_frames / build_s, 1),
+            "raw_cursor_read_images_per_s": round(raw, 1),
+            "data_layer_images_per_s": round(free["images_per_s"], 1),
+            "data_layer_vs_raw_read": round(free["images_per_s"] / raw, 3),
+            "data_wait_per_iter_ms_no_compute": round(free["wait_per_iter_ms"], 2),
+            f"data_wait_per_iter_ms_with_{step_ms:g}ms_step": round(busy["wait_per_iter_ms"], 2),
+            "batch": batch, "crop": crop, "image_size": "455x256",
+        }
+    finally:
+        tmp.cleanup()
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--images", type=int, default=256)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--iters", type=int, default=30)
+    p.add_argument("--step-ms", type=float, default=50.0)
+    p.add_argument("--json", help="also write the figures to this file")
+    a = p.parse_args(argv)
+    figs = run(a.images, a.workers, a.batch, iters=a.iters, step_ms=a.step_ms)
+    text = json.dumps(figs, indent=2)
+    print(text)
+    if a.json:
+        Path(a.json).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
