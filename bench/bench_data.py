@@ -24,10 +24,11 @@ from posenet_euler.data.fixtures import make_7scenes  # noqa: E402
 from posenet_euler.data.lmdb_reader import open_env  # noqa: E402
 
 
-def _raw_read_rate(path: Path, min_seconds: float = 1.0) -> float:
-    """Cursor walk + Datum parse + uint8 view: what any reader of these records must pay."""
+def _raw_read_rate(path: Path, min_seconds: float = 1.0) -> tuple[float, float]:
+    """Cursor walk + Datum parse + uint8 array of the pixels: what a plain reader of these records
+    pays. Returns (images/s wall, CPU microseconds per image)."""
     env = open_env(path)
-    n, t0 = 0, time.perf_counter()
+    n, t0, c0 = 0, time.perf_counter(), time.process_time()
     while True:
         with env.begin(buffers=True) as txn:
             for _, buf in txn.cursor():
@@ -37,12 +38,15 @@ def _raw_read_rate(path: Path, min_seconds: float = 1.0) -> float:
                 n += 1
         dt = time.perf_counter() - t0
         if dt >= min_seconds:
-            return n / dt
+            return n / dt, 1e6 * (time.process_time() - c0) / n
 
 
 def _data_layer_rate(out: Path, batch: int, crop: int, iters: int, step_seconds: float,
-                     seed: int = 0) -> dict:
+                     seed: int = 0, threads: int | None = None) -> dict:
     from posenet_euler import Net
+    from posenet_euler.layers.data import DataLayer
+
+    DataLayer.PREFETCH_WORKERS = threads
 
     proto = (f'name: "bench" layer {{ name: "data" type: "Data" top: "data" top: "label" '
              f'include {{ phase: TRAIN }} transform_param {{ crop_size: {crop} mirror: false '
@@ -53,19 +57,21 @@ def _data_layer_rate(out: Path, batch: int, crop: int, iters: int, step_seconds:
     for _ in range(2):                      # threads up, queue full
         net.forward()
     w0 = layer.wait_seconds
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(iters):
         net.forward()
         if step_seconds:
             time.sleep(step_seconds)        # stands in for forward/backward of the model
     dt = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     wait = layer.wait_seconds - w0
     layer.close()
-    return {"images_per_s": iters * batch / dt, "wait_per_iter_ms": 1e3 * wait / iters}
+    return {"images_per_s": iters * batch / dt, "wait_per_iter_ms": 1e3 * wait / iters,
+            "cpu_us_per_image": 1e6 * cpu / (iters * batch)}
 
 
 def run(images: int = 256, workers: int = 2, batch: int = 64, crop: int = 224, iters: int = 30,
-        step_ms: float = 50.0, root: str | None = None) -> dict:
+        step_ms: float = 50.0, root: str | None = None, threads: int | None = None) -> dict:
     tmp = tempfile.TemporaryDirectory(dir=root)
     base = Path(tmp.name)
     try:
@@ -74,25 +80,33 @@ def run(images: int = 256, workers: int = 2, batch: int = 64, crop: int = 224, i
         scene = scenes.load_scene(str(src))
         out = base / "lmdb"
         t0 = time.perf_counter()
-        lmdb_writer.build_scene(scene, out, lmdb_writer.BuildOptions(workers=workers,
-                                                                     progress=False))
+        manifest = lmdb_writer.build_scene(scene, out, lmdb_writer.BuildOptions(
+            workers=workers, progress=False))
         build_s = time.perf_counter() - t0
+        cpu_ms = manifest["build"]["decode_cpu_ms_per_frame"]
         n_frames = images + 8
-        raw = _raw_read_rate(out / "train_lmdb")
-        free = _data_layer_rate(out, batch, crop, iters, 0.0)
-        busy = _data_layer_rate(out, batch, crop, max(10, iters // 3), step_ms / 1e3)
+        raw, raw_cpu = _raw_read_rate(out / "train_lmdb")
+        free = _data_layer_rate(out, batch, crop, iters, 0.0, threads=threads)
+        busy = _data_layer_rate(out, batch, crop, max(10, iters // 3), step_ms / 1e3,
+                                threads=threads)
         return {
             "cpu_count": os.cpu_count(),
             "build_workers": workers,
             "build_images": n_frames,
             "source_png_kb": round(float(png_kb), 1),
             "lmdb_build_images_per_s": round(n_frames / build_s, 1),
+            "lmdb_build_decode_cpu_ms_per_image": cpu_ms,
+            # what `workers` uncontended cores would reach (the main process only writes)
+            "lmdb_build_images_per_s_cpu_bound": round(workers * 1e3 / cpu_ms, 1),
             "raw_cursor_read_images_per_s": round(raw, 1),
+            "raw_cursor_read_cpu_us_per_image": round(raw_cpu, 1),
             "data_layer_images_per_s": round(free["images_per_s"], 1),
+            "data_layer_cpu_us_per_image": round(free["cpu_us_per_image"], 1),
             "data_layer_vs_raw_read": round(free["images_per_s"] / raw, 3),
             "data_wait_per_iter_ms_no_compute": round(free["wait_per_iter_ms"], 2),
             f"data_wait_per_iter_ms_with_{step_ms:g}ms_step": round(busy["wait_per_iter_ms"], 2),
             "batch": batch, "crop": crop, "image_size": "455x256",
+            "prefetch_threads": threads or "default",
         }
     finally:
         tmp.cleanup()
@@ -105,9 +119,10 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--iters", type=int, default=30)
     p.add_argument("--step-ms", type=float, default=50.0)
+    p.add_argument("--threads", type=int, default=None, help="Data layer prefetch threads")
     p.add_argument("--json", help="also write the figures to this file")
     a = p.parse_args(argv)
-    figs = run(a.images, a.workers, a.batch, iters=a.iters, step_ms=a.step_ms)
+    figs = run(a.images, a.workers, a.batch, iters=a.iters, step_ms=a.step_ms, threads=a.threads)
     text = json.dumps(figs, indent=2)
     print(text)
     if a.json:

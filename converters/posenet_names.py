@@ -316,7 +316,7 @@ def main(argv=None) -> int:
     p.add_argument("--names", nargs="+", metavar="NAME", help="map these names and print them")
     p.add_argument("--strict", action="store_true",
                    help="fail if a layer with weights is not in the table")
-    args = p.parse_args(argv)
+    args = p.parse_intermixed_args(argv)
     if args.names:
         if args.paths:
             p.error("give either --names or IN OUT, not both")

@@ -9,8 +9,8 @@ from .errors import PosenetEulerError
 
 # name -> module under posenet_euler.commands; each module has register(subparsers).
 COMMANDS = (
-    "train", "test", "time", "lmdb", "synth", "eval", "table1", "predict", "plot_log", "poses",
-    "convert",
+    "train", "test", "time", "lmdb", "synth", "run", "baseline", "demo", "sweep", "eval",
+    "table1", "predict", "plot_log", "poses",
 )
 
 

@@ -4,8 +4,12 @@ Frames are read with one cursor in key order (the test sequence order), transfor
 Data layer does (centre crop to the net's input size, mean image subtracted at the crop offset; the
 data helper's :class:`~posenet_euler.data.transform.DataTransformer`), and pushed through the net
 in batches. Orientation errors are quaternion angles (paper §3.2, eqs. 2-3): Euler outputs and
-labels are turned into quaternions first, quaternion outputs are normalised. The results go to
-``per_frame.csv`` and ``summary.json``, each written to a temporary name and ``os.replace``d.
+labels are turned into quaternions first, under the Euler convention the LMDB's manifest records
+(an explicitly requested one must match it), quaternion outputs are normalised. The quaternions
+kept are of the dataset's own rotation (7-Scenes camera-to-world, Cambridge the file's
+world-to-camera), whatever the convention. The results go to ``per_frame.csv`` (Euler columns
+named and computed by the convention) and ``summary.json``, each written to a temporary name and
+``os.replace``d.
 """
 from __future__ import annotations
 
@@ -20,19 +24,26 @@ from pathlib import Path
 import numpy as np
 
 from . import geometry, log
+from .conventions import DEFAULT, EulerConvention, check_compatible, for_dataset, from_manifest
 from .errors import ConfigError, DataError, ModelFileError, NetError
 from .metrics import summarize_errors
 
 ROT_TOKENS = ("rot", "euler", "wpqr", "quat")
 SUMMARY_KEYS = ("frames", "median_position_m", "mean_position_m", "median_orientation_deg",
                 "mean_orientation_deg")
-CSV_COLUMNS = (
-    ["frame", "key", "image"]
-    + [f"true_{c}" for c in "xyz"] + [f"pred_{c}" for c in "xyz"]
-    + [f"true_q{c}" for c in "wxyz"] + [f"pred_q{c}" for c in "wxyz"]
-    + [f"true_{c}" for c in ("yaw", "pitch", "roll")] + [f"pred_{c}" for c in ("yaw", "pitch", "roll")]
-    + ["position_error_m", "orientation_error_deg"]
-)
+
+
+def csv_columns(convention: EulerConvention = DEFAULT) -> list[str]:
+    """per_frame.csv's header; the Euler columns are named by the convention's angle names."""
+    names = convention.angle_names()
+    return (["frame", "key", "image"]
+            + [f"true_{c}" for c in "xyz"] + [f"pred_{c}" for c in "xyz"]
+            + [f"true_q{c}" for c in "wxyz"] + [f"pred_q{c}" for c in "wxyz"]
+            + [f"true_{c}" for c in names] + [f"pred_{c}" for c in names]
+            + ["position_error_m", "orientation_error_deg"])
+
+
+CSV_COLUMNS = csv_columns(DEFAULT)
 
 
 # -- small helpers ---------------------------------------------------------------------------
@@ -77,14 +88,26 @@ def resolve_layout(label: str | None, manifest: dict | None, manifest_path, lmdb
         if ours and ours != theirs:
             raise ConfigError(f"--label {label} but {manifest_path} says the labels of {lmdb} are "
                               f"'{manifest['label_layout']}'")
-        if theirs == "euler":
-            conv = str(manifest.get("euler_convention", "")).lower()
-            # Errors are only right if the labels use geometry.py's convention.
-            if conv and not all(t in conv for t in ("zyx", "intrinsic", "degree")):
-                raise DataError(f"{manifest_path}: euler_convention '{manifest['euler_convention']}'"
-                                f" is not this package's (ZYX intrinsic, degrees)")
         return theirs
     return ours
+
+
+def resolve_convention(manifest: dict | None, manifest_path, euler_seq: str | None = None,
+                       rotation: str | None = None) -> tuple[EulerConvention, str]:
+    """(Euler convention, dataset kind) of an LMDB: the manifest's, checked against
+    --euler-seq / --rotation when either is given (a mismatch is a ConfigError: the angles would
+    be read as other rotations); without a manifest entry, the requested or the paper's one.
+
+    The request is completed as the LMDB build completes it: ``rotation`` None is the dataset's
+    own (:func:`conventions.for_dataset` of the manifest's ``dataset``)."""
+    kind = str((manifest or {}).get("dataset") or "7scenes")
+    theirs = from_manifest(manifest, where=str(manifest_path)) if manifest else None
+    requested = None
+    if euler_seq is not None or rotation is not None:
+        requested = for_dataset(kind, seq=euler_seq or "ZYX", rotation=rotation)
+    if theirs is not None and requested is not None:
+        check_compatible(theirs, requested, where=str(manifest_path))
+    return theirs or requested or for_dataset(kind), kind
 
 
 def find_mean(lmdb, manifest: dict | None, explicit=None) -> Path | None:
@@ -234,14 +257,30 @@ class EvalResult:
     position_errors: np.ndarray
     orientation_errors: np.ndarray
     summary: dict = field(default_factory=dict)
+    convention: EulerConvention = DEFAULT   # of the labels; names and computes the CSV angles
+    dataset: str = "7scenes"                # whose own rotation the quaternions are
 
 
-def rotations_to_quat(rot: np.ndarray, kind: str, where: str) -> np.ndarray:
-    """(n, 3) Euler degrees or (n, 4) quaternions -> unit quaternions (n, 4)."""
+def rotations_to_quat(rot: np.ndarray, kind: str, where: str,
+                      convention: EulerConvention = DEFAULT, dataset: str = "7scenes"
+                      ) -> np.ndarray:
+    """(n, 3) Euler angles of ``convention`` or (n, 4) quaternions -> unit quaternions (n, 4) of
+    the dataset's own rotation (the one a quaternion label holds: Cambridge world-to-camera)."""
     try:
-        return geometry.euler_to_quat(rot) if kind == "euler" else geometry.normalize_quat(rot)
+        if kind != "euler":
+            return geometry.normalize_quat(rot)
+        q = convention.quat_from_label(rot)          # camera-to-world
+        if dataset == "cambridge":
+            q = q * np.array([1.0, -1.0, -1.0, -1.0])
+        return geometry.normalize_quat(q)
     except ValueError as exc:
         raise DataError(f"{where}: {exc}") from None
+
+
+def euler_columns(quat: np.ndarray, convention: EulerConvention, dataset: str) -> np.ndarray:
+    """(n, 3) angles under ``convention`` of quaternions of the dataset's own rotation."""
+    from .data.scenes import rotation_world_cam
+    return convention.label_from_matrix(rotation_world_cam(quat, dataset), tol=None)
 
 
 def _rot_kind(n: int, what: str) -> str:
@@ -254,7 +293,11 @@ def _rot_kind(n: int, what: str) -> str:
 
 def evaluate(model, weights, lmdb, *, label: str | None = None, mean=None, no_mean: bool = False,
              batch: int = 32, device="cpu", xyz_blob: str | None = None,
-             rot_blob: str | None = None) -> EvalResult:
+             rot_blob: str | None = None, euler_seq: str | None = None,
+             rotation: str | None = None) -> EvalResult:
+    """Errors of ``model`` with ``weights`` over every frame of ``lmdb``. ``euler_seq`` /
+    ``rotation``: the Euler convention the net's angles are in, which must be the LMDB's
+    (default: the manifest's)."""
     import torch
 
     from .caffe.io import read_binaryproto
@@ -267,6 +310,7 @@ def evaluate(model, weights, lmdb, *, label: str | None = None, mean=None, no_me
         raise DataError(f"{lmdb}: no LMDB here (expected the folder holding data.mdb)")
     manifest, manifest_path = read_manifest(lmdb)
     layout = resolve_layout(label, manifest, manifest_path, lmdb)
+    conv, dataset = resolve_convention(manifest, manifest_path, euler_seq, rotation)
     net_param, net_mean = prepare_net_param(model)
     mean_path = None if no_mean else find_mean(lmdb, manifest, mean)
     if mean_path is None and not no_mean and net_mean:
@@ -292,6 +336,7 @@ def evaluate(model, weights, lmdb, *, label: str | None = None, mean=None, no_me
     frames_map, frames_path = find_frames(lmdb, manifest)
     log.info(f"Evaluating {model} with {weights} on {lmdb} (labels "
              f"{layout or 'inferred'}, outputs {xyz_name} / {rot_name}, input {'x'.join(map(str, shape))})")
+    log.info(f"Euler angles: {conv.describe()}")
 
     keys, labels, pos, rots = [], [], [], []
     with torch.no_grad():
@@ -321,8 +366,8 @@ def evaluate(model, weights, lmdb, *, label: str | None = None, mean=None, no_me
         raise DataError(f"net output is not finite for {int(bad.sum())} frame(s), first key "
                         f"{keys[int(np.argmax(bad))]}")
     true_pos, true_rot = labels[:, :3], labels[:, 3:]
-    true_q = rotations_to_quat(true_rot, layout, f"{lmdb} labels")
-    pred_q = rotations_to_quat(rots, pred_kind, f"blob '{rot_name}'")
+    true_q = rotations_to_quat(true_rot, layout, f"{lmdb} labels", conv, dataset)
+    pred_q = rotations_to_quat(rots, pred_kind, f"blob '{rot_name}'", conv, dataset)
     pos_err = geometry.position_error(pos, true_pos)
     ori_err = geometry.orientation_error_deg(pred_q, true_q)
     summary = summarize_errors(pos_err, ori_err)
@@ -330,7 +375,10 @@ def evaluate(model, weights, lmdb, *, label: str | None = None, mean=None, no_me
         "max_position_m": float(pos_err.max()), "max_orientation_deg": float(ori_err.max()),
         "label_layout": layout, "prediction": pred_kind,
         "orientation_metric": "2*acos(|<q_pred, q_true>|) in degrees (paper eq. 2-3)",
-        "euler_convention": "ZYX intrinsic (yaw, pitch, roll), degrees",
+        "euler_convention": conv.to_dict(), "euler_angles": list(conv.angle_names()),
+        "dataset": dataset,
+        "quaternion_rotation": ("world-to-camera (the dataset quaternion as given)"
+                                if dataset == "cambridge" else "camera-to-world"),
         "model": os.path.abspath(model), "weights": ",".join(os.path.abspath(w) for w in
                                                              str(weights).split(",")),
         "lmdb": str(lmdb.resolve()), "mean_file": str(Path(mean_path).resolve()) if mean_path else None,
@@ -341,17 +389,18 @@ def evaluate(model, weights, lmdb, *, label: str | None = None, mean=None, no_me
     })
     return EvalResult(keys=keys, images=[frames_map.get(k, "") for k in keys], true_pos=true_pos,
                       pred_pos=pos, true_quat=true_q, pred_quat=pred_q, position_errors=pos_err,
-                      orientation_errors=ori_err, summary=summary)
+                      orientation_errors=ori_err, summary=summary, convention=conv,
+                      dataset=dataset)
 
 
 # -- writing ---------------------------------------------------------------------------------
 
 def per_frame_csv(res: EvalResult) -> str:
-    te = geometry.quat_to_euler(res.true_quat)
-    pe = geometry.quat_to_euler(res.pred_quat)
+    te = euler_columns(res.true_quat, res.convention, res.dataset)
+    pe = euler_columns(res.pred_quat, res.convention, res.dataset)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(CSV_COLUMNS)
+    w.writerow(csv_columns(res.convention))
     for i, key in enumerate(res.keys):
         nums = np.concatenate([res.true_pos[i], res.pred_pos[i], res.true_quat[i], res.pred_quat[i],
                                te[i], pe[i], [res.position_errors[i], res.orientation_errors[i]]])
@@ -373,11 +422,17 @@ def write_results(res: EvalResult, out, plots: bool = True) -> dict:
 
 
 def read_per_frame(path) -> dict[str, np.ndarray]:
-    """A per_frame.csv back as columns (numbers as float64, key/image as str arrays)."""
+    """A per_frame.csv back as columns (numbers as float64, key/image as str arrays), the Euler
+    columns under whichever names the file's header gives them."""
     with open(path, newline="") as fh:
-        rows = list(csv.DictReader(fh))
+        reader = csv.DictReader(fh)
+        rows = list(reader)
+        header = list(reader.fieldnames or [])
+    missing = [c for c in CSV_COLUMNS[:17] + CSV_COLUMNS[-2:] if c not in header]
+    if missing or len(header) != len(CSV_COLUMNS):
+        raise DataError(f"{path}: not a per_frame.csv (header {header})")
     cols = {}
-    for c in CSV_COLUMNS:
+    for c in header:
         vals = [r[c] for r in rows]
         cols[c] = np.asarray(vals) if c in ("key", "image") else np.asarray(vals, dtype=np.float64)
     return cols
@@ -391,5 +446,5 @@ def summary_lines(summary: dict) -> list[str]:
 
 
 __all__ = ["EvalResult", "evaluate", "write_results", "read_per_frame", "per_frame_csv",
-           "detect_head_blobs", "input_shape", "resolve_layout", "summary_lines",
-           "write_text_atomic", "CSV_COLUMNS", "SUMMARY_KEYS"]
+           "detect_head_blobs", "input_shape", "resolve_layout", "resolve_convention",
+           "summary_lines", "write_text_atomic", "csv_columns", "CSV_COLUMNS", "SUMMARY_KEYS"]

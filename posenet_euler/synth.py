@@ -20,7 +20,8 @@ function of the floor position (``camera_height``, spanning ~0.45 m) plus a +-4 
 frame has a training frame within 0.3 m and 15 deg.  Test sequences are slower (~4 cm, ~2 deg per
 frame), distinct paths inside 80 % of the same ranges, passing between the training paths.  Cycles
 per sequence are fixed, so ``n`` only sets how densely a sequence samples its path.  The optional
-``spin`` sequence turns the heading through one full 360 deg (crossing +-180 deg halfway).
+``spin`` sequence turns the heading through one full 360 deg from a random start (crossing
++-180 deg once).
 
 Default scene: 4 train x 300 + 2 test x 200 = 1600 frames (seq-01..04 train, seq-05..06 test);
 ``include_spin`` adds seq-07 (360 frames), listed in no split file unless ``spin_split`` says so.

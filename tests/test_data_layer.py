@@ -254,6 +254,11 @@ def test_prefetch_threads_same_batches_and_wait_seconds(small):
     layer = nets[1].layer_dict["data"]
     assert isinstance(layer.wait_seconds, float) and layer.wait_seconds >= 0
     assert layer.batches_served == 5
+    for _ in range(20):
+        nets[1].forward()
+    # batch arrays are recycled once the consumer lets go of them: depth 4 + the one in net.blobs
+    # + the one being filled, not one per batch
+    assert layer.source.buffers.allocated <= 7
     layer.close()
 
 
@@ -261,3 +266,22 @@ def test_two_nets_share_one_lmdb(small):
     root, *_ = small
     a, b = _net(_proto("db"), root), _net(_proto("db"), root, phase="TRAIN")
     np.testing.assert_array_equal(a.forward()["data"].numpy(), b.forward()["data"].numpy())
+
+
+def test_skip_batches_resumes_exactly(small):
+    root, *_ = small
+    tp = 'crop_size: 8 mirror: true mean_file: "mean.binaryproto"'
+    ref = _net(_proto("db", batch=3, tp=tp), root, phase="TRAIN", seed=9)
+    want = [ref.forward()["data"].numpy().copy() for _ in range(6)]
+    for started in (False, True):
+        net = _net(_proto("db", batch=3, tp=tp), root, phase="TRAIN", seed=9)
+        layer = net.layer_dict["data"]
+        if started:
+            np.testing.assert_array_equal(net.forward()["data"].numpy(), want[0])
+            layer.skip_batches(3)
+        else:
+            layer.skip_batches(4)
+        assert layer.next_batch == 4
+        np.testing.assert_array_equal(net.forward()["data"].numpy(), want[4])
+        layer.close()                      # restarts where it stopped
+        np.testing.assert_array_equal(net.forward()["data"].numpy(), want[5])

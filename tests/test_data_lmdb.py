@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
-from posenet_euler import cli, geometry
+from posenet_euler import cli, conventions, geometry
 from posenet_euler.caffe import caffe_pb2
 from posenet_euler.caffe.io import read_binaryproto
 from posenet_euler.data import lmdb_writer, scenes
@@ -54,6 +54,7 @@ def test_7scenes_round_trip_pixels_and_euler(tmp_path, seven):
     assert m["label_layout"] == "euler"
     assert m["euler_convention"] == "ZYX intrinsic, degrees, camera-to-world, wrapped (-180,180]"
     assert json.loads((out / "manifest.json").read_text()) == m
+    assert conventions.from_manifest(m) == conventions.for_dataset("7scenes")
     by_name = {f.name: f for s in scene.frames.values() for f in s}
     for split in ("train", "test"):
         keys, imgs, _, floats = read_all(out / f"{split}_lmdb")
@@ -103,6 +104,7 @@ def test_cambridge_quaternion_layout_encoded_png_shorter_side(tmp_path):
     assert rc == 0
     m = json.loads((out / "manifest.json").read_text())
     assert m["label_layout"] == "quaternion" and m["encoded"] == "png"
+    assert conventions.from_manifest(m).rotation == "world-to-camera"
     assert m["image_shape_chw"] == [3, 16, 21]                  # 40x30 → shorter side 16
     scene = scenes.load_scene(str(src))
     by_name = {f.name: f for s in scene.frames.values() for f in s}
@@ -158,7 +160,8 @@ def test_refuses_to_replace_a_foreign_folder(tmp_path, seven):
 def test_mixed_image_sizes_cannot_make_one_mean(tmp_path, seven):
     img = cv2.imread(str(seven / "seq-01" / "frame-000000.color.png"))
     cv2.imwrite(str(seven / "seq-01" / "frame-000002.color.png"), cv2.resize(img, (30, 30)))
-    with pytest.raises(DataError, match=r"frame-00000\d\.color\.png: image is 3x30x(30|40) \(CxHxW\) after resizing but earlier frames are 3x30x(30|40)"):
+    with pytest.raises(DataError, match=r"frame-00000\d\.color\.png: image is 3x30x(30|40) "
+                                        r"\(CxHxW\) after resizing but earlier frames are 3x30x"):
         lmdb_writer.build_scene(scenes.load_scene(str(seven)), tmp_path / "o", _opts(resize=None))
 
 

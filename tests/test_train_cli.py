@@ -141,8 +141,7 @@ def test_test_command_prints_batches_and_means(tmp_path, logbuf, monkeypatch):
 
 @pytest.mark.parametrize("args, message", [
     (["--weights", "a.caffemodel", "--snapshot", "b.solverstate"], "but not both"),
-    (["--gpu", "0,1"], "not yet supported"),
-])
+])   # several GPUs / processes: tests/test_distributed.py
 def test_train_flag_errors(tmp_path, logbuf, capsys, args, message):
     solver = make_case(tmp_path, "max_iter: 1\n")
     assert cli.main(["train", "--solver", str(solver), *args]) == 2

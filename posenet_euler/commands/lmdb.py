@@ -6,6 +6,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from ..conventions import ROTATIONS, SEQUENCES
 from ..data import lmdb_writer, scenes
 
 HELP = "build the train/test LMDBs and the mean image of a 7-Scenes or Cambridge scene"
@@ -27,6 +28,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--layout", default="euler", choices=("euler", "quaternion", "posenet7"),
                    help="label layout in float_data: euler = x y z yaw pitch roll (degrees), "
                         "quaternion/posenet7 = x y z w p q r (PoseNet's)")
+    p.add_argument("--euler-seq", default="ZYX", choices=SEQUENCES, metavar="SEQ",
+                   help="Euler axis sequence of the labels, uppercase intrinsic / lowercase "
+                        "extrinsic (scipy's naming, e.g. ZYX, YXZ, zxz); default ZYX = Z-Y'-X'' "
+                        "(yaw, pitch, roll), the paper's")
+    p.add_argument("--rotation", default=None, choices=ROTATIONS,
+                   help="rotation the Euler labels decompose (default: the paper's, the "
+                        "dataset's own: 7-Scenes camera-to-world, Cambridge world-to-camera i.e. "
+                        "its quaternion as given)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
 
 
@@ -41,12 +50,17 @@ def run(args) -> int:
     out = Path(args.out) if args.out else scenes.data_root(args.data) / "lmdb" / scene.name
     opts = lmdb_writer.BuildOptions(layout=args.layout, resize=args.resize, encoded=args.encoded,
                                     workers=args.workers, seed=args.seed,
-                                    progress=not args.quiet)
+                                    progress=not args.quiet, euler_seq=args.euler_seq,
+                                    rotation=args.rotation)
     command = getattr(args, "_command", None) or "posenet-euler lmdb " + " ".join(
         shlex.quote(a) for a in sys.argv[1:] if a != "lmdb")
     m = lmdb_writer.build_scene(scene, out, opts, command=command)
     counts = ", ".join(f"{k} {v['count']}" for k, v in m["splits"].items())
-    print(f"wrote {out} ({counts} frames, {m['resize']}, labels {m['label_layout']})")
+    labels = m["label_layout"]
+    if labels == "euler":
+        labels += f" {' '.join(m['label_fields'][3:])} ({m['euler_convention']['euler_seq']} of "
+        labels += f"the {m['euler_convention']['rotation']} rotation)"
+    print(f"wrote {out} ({counts} frames, {m['resize']}, labels {labels})")
     return 0
 
 

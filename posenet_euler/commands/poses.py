@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..conventions import ROTATIONS, SEQUENCES, for_dataset
+from ..data.scenes import scene_rotations
 from ..errors import DataError
 
 
@@ -40,27 +41,6 @@ def register(sub):
     p.add_argument("--json", default=None, help="also write the reports as JSON here")
     p.set_defaults(func=run, _parser=p)
     return p
-
-
-def scene_rotations(scene) -> tuple[dict, dict]:
-    """({split: (N, 3, 3) R_world_cam}, {split: per-frame sequence ids}) of a
-    :class:`~posenet_euler.data.scenes.Scene`, frames in file order.
-
-    Cambridge frames carry the file's quaternion, which is world-to-camera (see
-    :func:`geometry.pose_from_cambridge`); its matrix is transposed to get R_world_cam.
-    """
-    from .. import geometry
-    rots, seqs = {}, {}
-    for split, frames in scene.frames.items():
-        if not frames:
-            continue
-        q = np.stack([f.quat for f in frames])
-        R = geometry.quat_to_matrix(q)
-        if scene.kind == "cambridge":
-            R = np.swapaxes(R, -1, -2)
-        rots[split] = R
-        seqs[split] = np.array([f.name.split("/", 1)[0] if "/" in f.name else "" for f in frames])
-    return rots, seqs
 
 
 def load_scene_poses(name_or_path, data=None):

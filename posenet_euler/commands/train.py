@@ -4,6 +4,10 @@ Flags are Caffe's (``--solver``, ``--weights``, ``--snapshot``, ``--gpu``, ``--s
 ``--sighup_effect``, ``--level``, ``--stage``; the single-dash spellings work too), plus
 ``--iterations`` to override max_iter and ``--progress_seconds`` for a progress line between the
 display lines of long runs.
+
+Several GPUs (``--gpu 0,1`` / ``--gpu all``) or ``--cpu-procs N`` start one process per GPU (or N
+on the CPU) through :func:`posenet_euler.distributed.launch`; under ``torchrun`` the command joins
+the job instead (docs/distributed.md).
 """
 from __future__ import annotations
 
@@ -29,9 +33,13 @@ def register(sub):
     _flag(p, "weights", help="pretrained weights to finetune from, separated by ','; "
                              "cannot be given together with --snapshot")
     _flag(p, "snapshot", help="a .solverstate (or .solverstate.h5) to resume training from")
-    _flag(p, "gpu", help="GPU device id ('0'); several ids or 'all' need multi-process training, "
-                         "not yet supported. Default: the solver's solver_mode/device_id when CUDA "
-                         "is available, else the CPU")
+    _flag(p, "gpu", help="GPU device id ('0'); several ids ('0,1') or 'all' train with one process "
+                         "per GPU (the effective batch is #GPUs x batch_size). Default: the "
+                         "solver's solver_mode/device_id when CUDA is available, else the CPU; "
+                         "under torchrun, GPU LOCAL_RANK")
+    p.add_argument("--cpu-procs", "--cpu_procs", "-cpu_procs", dest="cpu_procs", type=int,
+                   metavar="N", help="train with N processes on the CPU (torch.distributed over "
+                                     "gloo; the effective batch is N x batch_size)")
     _flag(p, "iterations", type=int, help="override the solver's max_iter")
     _flag(p, "sigint_effect", default="stop", choices=SIGNAL_EFFECTS,
           help="action on SIGINT (and SIGTERM): stop (after the snapshot that "
@@ -50,18 +58,48 @@ def register(sub):
 def _device_flag(args, param) -> str | None:
     """Caffe: with no --gpu, solver_mode GPU (Caffe's default) picks device_id."""
     import torch
-    from ..devices import parse_gpus
     flag = args.gpu
     if (flag is None or flag == "") and param.solver_mode == param.GPU \
             and torch.cuda.is_available():
         flag = str(param.device_id)
-    gpus = parse_gpus(flag)
-    if len(gpus) > 1:
-        raise ConfigError(f"--gpu {args.gpu}: training on several GPUs "
-                          f"({', '.join(map(str, gpus))}) needs one process per GPU "
-                          "(torch.distributed), which is not yet supported here; give one id, "
-                          f"e.g. --gpu {gpus[0]}")
     return flag
+
+
+def _processes(args, param) -> tuple[int, str]:
+    """How many processes a top-level run starts (1: this one trains alone) and on what."""
+    import torch
+    from ..devices import parse_gpus
+    if args.cpu_procs is not None:
+        if args.cpu_procs < 1:
+            raise ConfigError(f"--cpu-procs must be >= 1, got {args.cpu_procs}")
+        if args.gpu not in (None, ""):
+            raise ConfigError("--cpu-procs trains on the CPU; give either it or --gpu")
+        return args.cpu_procs, "CPU, gloo"
+    gpus = parse_gpus(_device_flag(args, param))
+    if len(gpus) <= 1:
+        return 1, ""
+    if not torch.cuda.is_available():
+        raise ConfigError(f"--gpu {args.gpu}: training on {len(gpus)} GPUs needs CUDA, which is "
+                          f"not available on this machine; use --cpu-procs {len(gpus)} for "
+                          f"multi-process training on the CPU")
+    count = torch.cuda.device_count()
+    if max(gpus) >= count:
+        raise ConfigError(f"--gpu {args.gpu}: only {count} CUDA device(s) visible")
+    return len(gpus), f"GPUs {','.join(map(str, gpus))}, NCCL"
+
+
+def _child_argv(args) -> list[str]:
+    """This command's flags, for the processes the launcher starts (cli.main may have been
+    given a list, so sys.argv is not it)."""
+    out = [f"--solver={args.solver}"]
+    for name in ("weights", "snapshot", "gpu", "iterations", "cpu_procs"):
+        value = getattr(args, name)
+        if value is not None:
+            out.append(f"--{name}={value}")
+    out += [f"--sigint_effect={args.sigint_effect}", f"--sighup_effect={args.sighup_effect}",
+            f"--level={args.level}", f"--stage={args.stage}",
+            f"--progress_seconds={args.progress_seconds!r}"]
+    return out
 
 
 class Progress:
@@ -113,15 +151,35 @@ def run(args) -> int:
         if args.iterations < 0:
             raise ConfigError(f"--iterations must be >= 0, got {args.iterations}")
         param.max_iter = args.iterations
-    device = select_device(_device_flag(args, param))
-    with SignalHandler(args.sigint_effect, args.sighup_effect) as handler:
-        solver = solver_class(param.type)(param, device=device, source=source)
-        solver.set_action_function(handler.requested_action)
-        solver.callbacks.append(Progress(args.progress_seconds, param.max_iter))
-        if args.snapshot:
-            log.info(f"Resuming from {args.snapshot}")
-            solver.restore(args.snapshot)
-        log.info("Starting Optimization")
-        solver.solve()
-    log.info("Optimization Done.")
+    from .. import distributed
+    env = distributed.env_from_os()
+    group = None
+    if env is None:
+        nprocs, what = _processes(args, param)
+        if nprocs > 1:
+            return distributed.launch(_child_argv(args), nprocs, what)
+        device = select_device(_device_flag(args, param))
+    else:
+        from ..devices import parse_gpus
+        device = distributed.worker_device(env, parse_gpus(args.gpu), args.cpu_procs is not None,
+                                           param.solver_mode == param.GPU)
+        group = distributed.Group(env, device)
+        log.info("Use CPU." if device.type == "cpu" else f"Use GPU with device ID {device.index}")
+    try:
+        with SignalHandler(args.sigint_effect, args.sighup_effect) as handler:
+            solver = solver_class(param.type)(param, device=device, source=source, dist=group)
+            solver.set_action_function(handler.requested_action)
+            solver.callbacks.append(Progress(args.progress_seconds, param.max_iter))
+            if args.snapshot:
+                log.info(f"Resuming from {args.snapshot}")
+                solver.restore(args.snapshot)
+            log.info("Starting Optimization")
+            solver.solve()
+        log.info("Optimization Done.")
+    except BaseException:
+        if group is not None:
+            group.close(wait=False)
+        raise
+    if group is not None:
+        group.close()
     return 0

@@ -5,10 +5,14 @@ several readers never contend for a lock file.
 """
 from __future__ import annotations
 
+import gc
 import os
+import struct
 import threading
+import time
 import weakref
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import lmdb
@@ -46,11 +50,19 @@ def open_env(path: str | os.PathLike) -> lmdb.Environment:
                 return env
             except lmdb.Error:       # closed by someone
                 pass
-        try:
-            env = lmdb.open(str(path), readonly=True, lock=False, readahead=False,
-                            max_readers=512, subdir=True)
-        except lmdb.Error as exc:
-            raise DataError(f"{path}: cannot open LMDB ({exc})") from None
+        for attempt in range(20):
+            try:
+                env = lmdb.open(str(path), readonly=True, lock=False, readahead=False,
+                                max_readers=512, subdir=True)
+                break
+            except lmdb.Error as exc:
+                # An Environment that just became garbage (its weak reference already cleared,
+                # e.g. by a collection running in another thread) is still open until it is
+                # deallocated; collect and retry instead of failing on that race.
+                if "already open" not in str(exc) or attempt == 19:
+                    raise DataError(f"{path}: cannot open LMDB ({exc})") from None
+                gc.collect()
+                time.sleep(0.01 * attempt)
         _ENVS[key] = env
         return env
 
@@ -62,6 +74,105 @@ def parse_datum(buf, where: str) -> caffe_pb2.Datum:
     except Exception as exc:  # protobuf raises DecodeError; upb may raise others on garbage
         raise DataError(f"{where}: value is not a Caffe Datum ({exc})") from None
     return d
+
+
+class DatumView(NamedTuple):
+    """A Datum read in place: ``data`` is a slice of the record's buffer, nothing is copied."""
+    channels: int
+    height: int
+    width: int
+    data: memoryview | None
+    label: int
+    float_data: list
+    encoded: bool
+
+
+def _varint(b, i: int, n: int, where: str) -> tuple[int, int]:
+    result = shift = 0
+    while i < n:
+        x = b[i]
+        i += 1
+        result |= (x & 0x7F) << shift
+        if x < 0x80:
+            return result, i
+        shift += 7
+        if shift > 63:
+            break
+    raise DataError(f"{where}: value is not a Caffe Datum (bad varint)")
+
+
+def view_datum(buf, where: str) -> DatumView:
+    """Parse Datum's wire format without copying ``data`` (the Data layer's hot path: a 455x256
+    image is 350 KB that protobuf would copy out of the LMDB map, then numpy would view)."""
+    b = memoryview(buf)
+    if b.format != "B" or b.ndim != 1:
+        b = b.cast("B")
+    n = len(b)
+    i = 0
+    c = h = w = label = 0
+    enc = False
+    data = None
+    floats: list = []
+    while i < n:
+        key, i = _varint(b, i, n, where)
+        field, wt = key >> 3, key & 7
+        if wt == 0:
+            v, i = _varint(b, i, n, where)
+            if field == 1:
+                c = v
+            elif field == 2:
+                h = v
+            elif field == 3:
+                w = v
+            elif field == 5:
+                label = v - (1 << 64) if v >= 1 << 63 else v
+            elif field == 7:
+                enc = bool(v)
+        elif wt == 2:
+            ln, i = _varint(b, i, n, where)
+            if i + ln > n:
+                raise DataError(f"{where}: value is not a Caffe Datum (truncated field {field})")
+            if field == 4:
+                data = b[i:i + ln]
+            elif field == 6:                       # packed float_data
+                floats.extend(struct.unpack_from(f"<{ln // 4}f", b, i))
+            i += ln
+        elif wt == 5:
+            if i + 4 > n:
+                raise DataError(f"{where}: value is not a Caffe Datum (truncated)")
+            if field == 6:                         # proto2 default: one tag per float
+                floats.append(struct.unpack_from("<f", b, i)[0])
+            i += 4
+        elif wt == 1:
+            i += 8
+        else:
+            raise DataError(f"{where}: value is not a Caffe Datum (wire type {wt})")
+    if i != n:
+        raise DataError(f"{where}: value is not a Caffe Datum (truncated)")
+    return DatumView(c, h, w, data, label, floats, enc)
+
+
+def view_to_array(v: DatumView, where: str, flag: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    """The image of a :class:`DatumView` as (C, H, W); raw pixels stay a view of the buffer."""
+    if v.encoded:
+        if v.data is None:
+            raise DataError(f"{where}: encoded Datum without data")
+        img = cv2.imdecode(np.frombuffer(v.data, np.uint8), flag)
+        if img is None:
+            raise DataError(f"{where}: encoded Datum does not decode as an image")
+        return img[None] if img.ndim == 2 else img.transpose(2, 0, 1)
+    c, h, w = v.channels, v.height, v.width
+    count = c * h * w
+    if count <= 0:
+        raise DataError(f"{where}: raw Datum has shape {c}x{h}x{w}")
+    if v.data is not None and len(v.data):
+        if len(v.data) != count:
+            raise DataError(f"{where}: raw Datum says {c}x{h}x{w} = {count} bytes but holds "
+                            f"{len(v.data)}")
+        return np.frombuffer(v.data, np.uint8).reshape(c, h, w)
+    if len(v.float_data) == count:
+        return np.asarray(v.float_data, dtype=np.float32).reshape(c, h, w)
+    raise DataError(f"{where}: raw Datum {c}x{h}x{w} has no pixel data")
 
 
 def decode_flag(force_color: bool = False, force_gray: bool = False) -> int:

@@ -5,6 +5,10 @@ create_posenet_lmdb_dataset.py (``cv2.resize`` to 455x256, bilinear), the pose i
 Decoding and resizing run in a process pool (ordered, a bounded window of chunks so memory does not
 grow with the scene); the main process writes the LMDB and keeps a float64 running sum for the mean.
 Everything is built in ``<target>.tmp-<pid>`` and renamed onto the target only when complete.
+
+Euler labels follow an :class:`~posenet_euler.conventions.EulerConvention` (default: the paper's,
+Z-Y'-X'' of the dataset's own rotation in degrees), recorded in the manifest with a pose report
+per split (angle ranges, wrap jumps, gimbal lock; also logged) and ``pose_angles.png``.
 """
 from __future__ import annotations
 
@@ -16,7 +20,6 @@ import multiprocessing as mp
 import os
 import shutil
 import signal
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -26,13 +29,21 @@ import cv2
 import lmdb
 import numpy as np
 
+from .. import log
 from ..caffe import caffe_pb2
+from ..conventions import EulerConvention, for_dataset
 from ..errors import ConfigError, DataError
 from . import labels as _labels
-from .scenes import Frame, Scene
+from .atomic import clean_stale, commit, looks_like_output
+from .progress import Progress
+from .scenes import Frame, Scene, scene_rotations
+
+__all__ = ["BuildOptions", "Progress", "build_scene", "write_split", "write_mean", "mean_blob",
+           "parse_resize", "resize_image", "read_frames_txt", "clean_stale", "DEFAULT_RESIZE"]
 
 DEFAULT_RESIZE = (455, 256)        # (width, height), PoseNet's cv2.resize(X, (455, 256))
 KEY_FORMAT = "%010d"
+POSE_PLOT = "pose_angles.png"
 _INITIAL_MAP_SIZE = 64 << 20
 
 
@@ -92,9 +103,13 @@ class BuildOptions:
     chunk: int = 8                   # frames per worker task and per write transaction
     map_size: int = _INITIAL_MAP_SIZE
     progress: bool = True
+    euler_seq: str = "ZYX"           # any of conventions.SEQUENCES
+    rotation: str | None = None      # None: the dataset's own (conventions.for_dataset)
+    pose_plot: bool = True           # write POSE_PLOT, the histogram of the Euler labels
 
     def check(self) -> "BuildOptions":
         self.layout = _labels.canonical_layout(self.layout)
+        self.convention("7scenes")       # ConfigError now for a bad --euler-seq / --rotation
         self.resize = parse_resize(self.resize)
         if self.encoded is not None:
             self.encoded = str(self.encoded).lower().lstrip(".")
@@ -106,37 +121,9 @@ class BuildOptions:
             self.workers = os.cpu_count() or 1
         return self
 
-
-# -- progress -----------------------------------------------------------------------------------
-
-class Progress:
-    """One stderr line: '\\r' updates on a terminal, a line every few seconds otherwise."""
-
-    def __init__(self, total: int, label: str, enabled: bool = True, stream=None):
-        self.total, self.label, self.enabled = total, label, enabled
-        self.stream = stream or sys.stderr
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self.done = 0
-        self.t0 = self._last = time.perf_counter()
-
-    def _line(self) -> str:
-        dt = max(time.perf_counter() - self.t0, 1e-9)
-        return f"{self.label}: {self.done}/{self.total} frames ({self.done / dt:.0f}/s)"
-
-    def update(self, n: int = 1) -> None:
-        self.done += n
-        if not self.enabled:
-            return
-        now = time.perf_counter()
-        if now - self._last >= (0.2 if self.tty else 5.0):
-            self._last = now
-            self.stream.write(("\r" + self._line()) if self.tty else (self._line() + "\n"))
-            self.stream.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            self.stream.write(("\r" if self.tty else "") + self._line() + "\n")
-            self.stream.flush()
+    def convention(self, kind: str) -> EulerConvention:
+        """The Euler convention of a scene of dataset ``kind``'s labels under these options."""
+        return for_dataset(kind, seq=self.euler_seq, rotation=self.rotation)
 
 
 # -- worker side --------------------------------------------------------------------------------
@@ -166,7 +153,9 @@ def _worker_init() -> None:
 
 
 def _process_chunk(task):
-    """Decode, resize, serialize. Returns (Datum bytes list, uint32 pixel sum or None, shapes)."""
+    """Decode, resize, serialize. Returns (Datum bytes list, uint32 pixel sum or None, shapes,
+    CPU seconds spent)."""
+    t0 = time.process_time()
     items, resize, encoded, want_sum = task
     out, shapes, total = [], [], None
     for path, label in items:
@@ -192,11 +181,12 @@ def _process_chunk(task):
         shapes.append(chw.shape)
         if want_sum:
             if total is None:
-                total = chw.astype(np.uint32)
+                # uint16 holds 257 images' sums and halves what goes back through the pipe
+                total = chw.astype(np.uint16 if len(items) <= 257 else np.uint32)
             elif chw.shape == total.shape:
                 total += chw
             # a size mismatch is reported by the main process from ``shapes``
-    return out, total, shapes
+    return out, total, shapes, time.process_time() - t0
 
 
 # -- main side ----------------------------------------------------------------------------------
@@ -262,22 +252,26 @@ def _put_chunk(env, start: int, values: list[bytes]) -> None:
 
 def write_split(path: Path, frames: list[Frame], opts: BuildOptions, *, shuffle: bool,
                 want_mean: bool, frames_txt: Path | None = None, label: str = "",
-                pool=None) -> dict:
-    """Write one LMDB (decoding in ``pool`` when given). Returns {'count', 'shape', 'mean' (or
-    None), 'order'}."""
+                pool=None, kind: str = "7scenes") -> dict:
+    """Write one LMDB (decoding in ``pool`` when given) of frames of a dataset ``kind``. Returns
+    {'count', 'shape', 'mean' (or None), 'order', 'seconds', 'decode_cpu_s'}."""
+    t_start = time.perf_counter()
     order = (np.random.default_rng(opts.seed).permutation(len(frames)) if shuffle
              else np.arange(len(frames)))
-    vecs = [_labels.label_vector(f.position, f.quat, opts.layout).tolist() for f in frames]
+    conv = opts.convention(kind)
+    vecs = [_labels.label_vector(f.position, f.quat, opts.layout, conv, kind).tolist()
+            for f in frames]
     tasks = (([(str(frames[i].image), vecs[i]) for i in order[s:s + opts.chunk]],
               opts.resize, opts.encoded, want_mean) for s in range(0, len(order), opts.chunk))
     path.mkdir(parents=True, exist_ok=True)
     env = lmdb.open(str(path), map_size=int(opts.map_size), subdir=True, meminit=False,
                     sync=False, map_async=True)
     prog = Progress(len(frames), label or path.name, enabled=opts.progress)
-    total, shape, written = None, None, 0
+    total, shape, written, cpu = None, None, 0, 0.0
     ftxt = open(frames_txt, "w") if frames_txt else None
     try:
-        for values, part, shapes in _results(tasks, pool, int(opts.workers)):
+        for values, part, shapes, chunk_cpu in _results(tasks, pool, int(opts.workers)):
+            cpu += chunk_cpu
             for j, s in enumerate(shapes):
                 if shape is None:
                     shape = s
@@ -309,7 +303,7 @@ def write_split(path: Path, frames: list[Frame], opts: BuildOptions, *, shuffle:
     prog.close()
     mean = (total / written).astype(np.float32)[None] if (want_mean and written) else None
     return {"count": written, "shape": list(shape) if shape else None, "mean": mean,
-            "order": order}
+            "order": order, "seconds": time.perf_counter() - t_start, "decode_cpu_s": cpu}
 
 
 def mean_blob(mean: np.ndarray) -> caffe_pb2.BlobProto:
@@ -330,60 +324,33 @@ def write_mean(path, mean: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
-# -- atomic output folder -----------------------------------------------------------------------
+def pose_reports(scene: Scene, conv: EulerConvention, title: str | None = None
+                 ) -> tuple[dict, dict]:
+    """({split: pose report}, {split: (N, 3) label angles}) of a scene's frames in file order
+    (trajectory order, whatever order an LMDB stores them in); each report line is logged."""
+    from ..pose_report import format_report, pose_report
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def clean_stale(target: Path) -> list[Path]:
-    """Remove ``<target>.tmp-<pid>`` / ``.old-<pid>`` folders left by builds that died."""
-    removed = []
-    if not target.parent.is_dir():
-        return removed
-    for p in target.parent.iterdir():
-        for tag in (".tmp-", ".old-"):
-            prefix = target.name + tag
-            if p.name.startswith(prefix) and p.name[len(prefix):].isdigit():
-                pid = int(p.name[len(prefix):])
-                if pid == os.getpid() or not _pid_alive(pid):
-                    shutil.rmtree(p, ignore_errors=True)
-                    removed.append(p)
-    return removed
-
-
-def _looks_like_output(target: Path) -> bool:
-    if not target.exists():
-        return True
-    if not target.is_dir():
-        return False
-    names = {p.name for p in target.iterdir()}
-    return not names or bool(names & {"manifest.json", "train_lmdb", "test_lmdb"})
-
-
-def _commit(tmp: Path, target: Path) -> None:
-    if target.exists():
-        old = target.with_name(f"{target.name}.old-{os.getpid()}")
-        os.rename(target, old)
-        os.rename(tmp, target)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.rename(tmp, target)
+    rots, seqs = scene_rotations(scene)
+    reports, angles = {}, {}
+    for split, R in rots.items():
+        angles[split] = conv.label_from_matrix(R)
+        reports[split] = pose_report(R, conv, sequences=seqs[split])
+        for line in format_report(reports[split], title=f"{title or scene.name} {split}"):
+            log.info(line)
+    return reports, angles
 
 
 def build_scene(scene: Scene, out, opts: BuildOptions | None = None, command: str | None = None
                 ) -> dict:
-    """Write ``out/{train,test}_lmdb``, ``{train,test}_frames.txt``, ``mean.binaryproto`` and
-    ``manifest.json``. Returns the manifest."""
+    """Write ``out/{train,test}_lmdb``, ``{train,test}_frames.txt``, ``mean.binaryproto``,
+    ``pose_angles.png`` and ``manifest.json``. Returns the manifest.
+
+    With ``workers > 1`` the decoding runs in a multiprocessing (forkserver) pool, so a script
+    calling this must do so under ``if __name__ == "__main__":`` (or pass ``workers=1``).
+    """
     opts = (opts or BuildOptions()).check()
     target = Path(out)
-    if not _looks_like_output(target):
+    if not looks_like_output(target):
         raise DataError(f"{target}: exists and is not an LMDB output folder (no manifest.json, "
                         f"train_lmdb or test_lmdb); refusing to replace it")
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -391,19 +358,24 @@ def build_scene(scene: Scene, out, opts: BuildOptions | None = None, command: st
     tmp = target.with_name(f"{target.name}.tmp-{os.getpid()}")
     tmp.mkdir()
     pool = None
+    conv = opts.convention(scene.kind)
     try:
+        reports, angles = pose_reports(scene, conv)
         n_chunks = sum(-(-len(f) // opts.chunk) for f in scene.frames.values())
         if n_chunks > 2:          # a pool costs ~0.5 s to start; tiny scenes are done sooner
             pool = make_pool(int(opts.workers))
         splits = {}
         shape = None
+        t_start = time.perf_counter()
+        decode_cpu = 0.0
         for split in ("train", "test"):
             if split not in scene.frames:
                 continue
             res = write_split(tmp / f"{split}_lmdb", scene.frames[split], opts,
                               shuffle=(split == "train"), want_mean=(split == "train"),
                               frames_txt=tmp / f"{split}_frames.txt",
-                              label=f"{scene.name} {split}", pool=pool)
+                              label=f"{scene.name} {split}", pool=pool, kind=scene.kind)
+            decode_cpu += res["decode_cpu_s"]
             if split == "train" and res["mean"] is not None:
                 write_mean(tmp / "mean.binaryproto", res["mean"])
                 shape = res["shape"]
@@ -420,8 +392,9 @@ def build_scene(scene: Scene, out, opts: BuildOptions | None = None, command: st
             "created": _dt.datetime.now().isoformat(timespec="seconds"),
             "command": command or f"build_scene({scene.name!r})",
             "label_layout": layout,
-            "label_fields": list(_labels.LAYOUTS[layout]),
-            "euler_convention": _labels.EULER_CONVENTION,
+            "label_fields": _labels.label_fields(layout, conv),
+            # The convention of the Euler labels (and of the pose report, whatever the layout).
+            "euler_convention": conv.to_dict(),
             "quaternion_convention": _labels.QUATERNION_CONVENTION,
             "rotation_source": ("pose.txt 3x3 block (camera-to-world)" if scene.kind == "7scenes"
                                 else "dataset_*.txt W P Q R as given"),
@@ -432,11 +405,26 @@ def build_scene(scene: Scene, out, opts: BuildOptions | None = None, command: st
             "mean_file": "mean.binaryproto" if shape is not None else None,
             "seed": opts.seed,
             "splits": splits,
+            "pose_report": reports,
+            "pose_plot": None,
         }
+        n_all = sum(v["count"] for v in splits.values())
+        secs = time.perf_counter() - t_start
+        manifest["build"] = {
+            "workers": int(opts.workers), "seconds": round(secs, 3),
+            "frames_per_s": round(n_all / secs, 1) if secs > 0 else None,
+            # CPU time of decode + resize + serialize, per frame: what one free core would need.
+            "decode_cpu_ms_per_frame": round(1e3 * decode_cpu / n_all, 3) if n_all else None,
+        }
+        if opts.pose_plot and angles:
+            from ..pose_report import plot_histograms
+            plot_histograms(angles, tmp / POSE_PLOT, conv,
+                            title=f"{scene.name}: {conv.describe()}")
+            manifest["pose_plot"] = POSE_PLOT
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
         close_pool(pool)
         pool = None
-        _commit(tmp, target)
+        commit(tmp, target)
     except BaseException:
         close_pool(pool)
         shutil.rmtree(tmp, ignore_errors=True)

@@ -79,6 +79,7 @@ class BufferPool:
 
     def __init__(self, limit: int = 8):
         self.limit = limit
+        self.allocated = 0             # arrays created so far (the rest of the gets reused one)
         self._arrays: list[np.ndarray] = []
         self._lock = threading.Lock()
 
@@ -93,6 +94,7 @@ class BufferPool:
                     arr = self._arrays[i]
                     return arr
             arr = np.empty(shape, dtype)
+            self.allocated += 1
             if len(self._arrays) < self.limit:
                 self._arrays.append(arr)
             return arr

@@ -269,3 +269,32 @@ def read_cambridge(folder: str | os.PathLike, splits=SPLITS) -> Scene:
         scene.frames[split] = frames
         scene.split_files[split] = split_file
     return scene
+
+
+# -- rotations ----------------------------------------------------------------------------------
+
+def rotation_world_cam(quat, kind: str) -> np.ndarray:
+    """(..., 3, 3) camera-to-world rotation of frame quaternions (w, x, y, z) of a dataset kind.
+
+    7-Scenes frames carry the quaternion of the pose.txt camera-to-world block; Cambridge frames
+    carry the file's quaternion, which is world-to-camera (see :func:`geometry.pose_from_cambridge`),
+    so its matrix is transposed."""
+    R = geometry.quat_to_matrix(geometry.normalize_quat(np.asarray(quat, dtype=np.float64)))
+    return np.swapaxes(R, -1, -2) if kind == "cambridge" else R
+
+
+def sequence_id(frame: Frame) -> str:
+    """The trajectory a frame belongs to: the first folder of its name ('seq-01', 'seq3')."""
+    return frame.name.split("/", 1)[0] if "/" in frame.name else ""
+
+
+def scene_rotations(scene: Scene) -> tuple[dict, dict]:
+    """({split: (N, 3, 3) R_world_cam}, {split: per-frame sequence ids}) of a :class:`Scene`,
+    frames in file order (the order of the trajectories, which a pose report needs)."""
+    rots, seqs = {}, {}
+    for split, frames in scene.frames.items():
+        if not frames:
+            continue
+        rots[split] = rotation_world_cam(np.stack([f.quat for f in frames]), scene.kind)
+        seqs[split] = np.array([sequence_id(f) for f in frames])
+    return rots, seqs

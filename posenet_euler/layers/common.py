@@ -73,7 +73,7 @@ class SliceLayer(Layer):
         else:
             self.axis = canonical_axis(self, sp.axis, len(shape))
         self.points = [int(p) for p in sp.slice_point]
-        n_top = len(self.param.top)
+        self.n_top = n_top = len(self.param.top)
         if self.points and len(self.points) != n_top - 1:
             raise self.error(f"{len(self.points)} slice_point(s) given for {n_top} tops; give "
                              f"{n_top - 1} (one fewer than tops) or none for equal parts")
@@ -82,7 +82,7 @@ class SliceLayer(Layer):
 
     def _sizes(self, shape):
         dim = shape[self.axis]
-        n_top = len(self.param.top)
+        n_top = self.n_top
         if not self.points:
             if dim % n_top:
                 raise self.error(f"{n_top} tops do not evenly divide axis {self.axis} of bottom "
@@ -100,7 +100,7 @@ class SliceLayer(Layer):
         return sizes
 
     def forward(self, x):
-        if len(self.param.top) == 1:
+        if self.n_top == 1:
             return x
         sizes = self._sizes(tuple(x.shape)) if tuple(x.shape) != self.bottom_shapes[0] else \
             [s[self.axis] for s in self.top_shapes]
@@ -111,9 +111,13 @@ class SliceLayer(Layer):
 class SplitLayer(Layer):
     NUM_TOP = (1, None)
 
+    def setup(self, bottom_shapes):
+        self.n_top = len(self.param.top)
+        return [bottom_shapes[0]] * self.n_top
+
     def forward(self, x):
         # Autograd sums the gradients of the copies, as Caffe's Split backward does.
-        return tuple(x for _ in self.param.top)
+        return tuple(x for _ in range(self.n_top))
 
 
 @register("Flatten")

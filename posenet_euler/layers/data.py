@@ -22,7 +22,8 @@ import torch
 from .. import log
 from ..caffe import caffe_pb2
 from ..errors import DataError
-from ..data.lmdb_reader import LmdbReader, datum_to_array, decode_flag, has_pixel_bytes, parse_datum
+from ..data.lmdb_reader import (LmdbReader, datum_to_array, decode_flag, has_pixel_bytes, view_datum,
+                                view_to_array)
 from ..data.prefetch import BufferPool, Prefetcher
 from ..data.transform import DataTransformer
 from .base import Layer, register
@@ -60,33 +61,37 @@ class BatchSource:
     def __call__(self, b: int):
         r = self.reader
         keys = r.keys
-        images, datums = [], []
+        positions = self.positions(b)
+        images, views = [], []
+        rng = np.random.default_rng([self.seed, self.rank, b]) if self.needs_rng else None
+        # Raw pixels are views into the LMDB map, valid while the transaction is open: the crop and
+        # mean subtraction read them in place.
         with r.env.begin(buffers=True) as txn:
-            for i in self.positions(b):
+            for i in positions:
                 key = keys[i]
                 buf = txn.get(key)
                 if buf is None:
                     raise DataError(f"{r.where(key)}: key vanished from the database")
-                d = parse_datum(buf, r.where(key))
-                img = datum_to_array(d, r.where(key), self.flag)
+                v = view_datum(buf, r.where(key))
+                img = view_to_array(v, r.where(key), self.flag)
                 if images and img.shape != images[0].shape:
                     raise DataError(f"{r.where(key)}: image is {'x'.join(map(str, img.shape))} but "
                                     f"the batch started with {'x'.join(map(str, images[0].shape))}")
                 images.append(img)
-                datums.append(d)
-        rng = np.random.default_rng([self.seed, self.rank, b]) if self.needs_rng else None
-        out = self.buffers.get((len(images),) + self.transformer.output_shape(images[0].shape))
-        data = self.transformer.transform_batch(images, rng, out)
+                views.append(v)
+            out = self.buffers.get((len(images),) + self.transformer.output_shape(images[0].shape))
+            data = self.transformer.transform_batch(images, rng, out)
+            del images
         if self.label_mode is None:
             return data, None
         if self.label_mode == "label":
-            return data, np.array([d.label for d in datums], dtype=np.float32)
-        label = np.empty((len(datums), self.label_size), np.float32)
-        for j, (i, d) in enumerate(zip(self.positions(b), datums)):
-            if len(d.float_data) != self.label_size:
-                raise DataError(f"{r.where(keys[i])}: float_data has {len(d.float_data)} values, "
+            return data, np.array([v.label for v in views], dtype=np.float32)
+        label = np.empty((len(views), self.label_size), np.float32)
+        for j, (i, v) in enumerate(zip(positions, views)):
+            if len(v.float_data) != self.label_size:
+                raise DataError(f"{r.where(keys[i])}: float_data has {len(v.float_data)} values, "
                                 f"the first record has {self.label_size}")
-            label[j] = d.float_data
+            label[j] = v.float_data
         return data, label
 
 
@@ -108,10 +113,10 @@ class DataLayer(Layer):
         path = self.ctx.resolve(dp.source)
         is_lmdb = (path / "data.mdb").is_file()
         if dp.backend == caffe_pb2.DataParameter.LEVELDB and (dp.HasField("backend") or not is_lmdb):
+            default = "" if dp.HasField("backend") else " (Caffe's default)"
             raise self.error(
-                f"backend LEVELDB{' (Caffe’s default)' if not dp.HasField('backend') else ''} is "
-                f"not supported (source '{dp.source}'); convert the data to LMDB "
-                f"(`posenet-euler lmdb`) and set data_param {{ backend: LMDB }}")
+                f"backend LEVELDB{default} is not supported (source '{dp.source}'); convert the "
+                f"data to LMDB (`posenet-euler lmdb`) and set data_param {{ backend: LMDB }}")
         try:
             self.reader = LmdbReader(path)
         except DataError as exc:
@@ -119,6 +124,11 @@ class DataLayer(Layer):
         if not len(self.reader):
             raise self.error(f"{path}: the LMDB is empty")
         self.batch_size = int(dp.batch_size)
+        legacy = [f for f in ("scale", "mean_file", "crop_size", "mirror") if dp.HasField(f)]
+        if legacy:
+            # Caffe upgrades these only in V1 'layers'; a V2 layer's data_param copies are unread.
+            log.warning(f"layer '{self.name}': data_param {', '.join(legacy)} ignored (as Caffe "
+                        f"does for 'layer' definitions); put them in transform_param")
         mean = mean_src = None
         if tp.mean_file:
             mean_path = self.ctx.resolve(tp.mean_file)
@@ -175,13 +185,29 @@ class DataLayer(Layer):
                                   label_mode, label_size, flag, int(self.ctx.seed), rank, skip)
         self.prefetch_depth = int(dp.prefetch)
         self._prefetcher: Prefetcher | None = None
+        self._start_index = 0
         return tops
 
     # -- running -------------------------------------------------------------------------------
     def _start(self) -> Prefetcher:
         workers = self.PREFETCH_WORKERS or max(1, (os.cpu_count() or 2) // 2)
-        self._prefetcher = Prefetcher(self.source, self.prefetch_depth, workers)
+        self._prefetcher = Prefetcher(self.source, self.prefetch_depth, workers,
+                                      start=self._start_index)
         return self._prefetcher
+
+    @property
+    def next_batch(self) -> int:
+        """Index of the batch the next forward() returns."""
+        return self._prefetcher.next_index if self._prefetcher is not None else self._start_index
+
+    def skip_batches(self, n: int) -> None:
+        """Move ``n`` batches ahead without reading them (a resumed run). Exact: the records and
+        the random crop/mirror draws of batch b depend on b alone."""
+        nxt = self.next_batch + int(n)
+        if self._prefetcher is not None:
+            self._prefetcher.close()
+            self._prefetcher = None
+        self._start_index = nxt
 
     @property
     def wait_seconds(self) -> float:
@@ -200,7 +226,9 @@ class DataLayer(Layer):
         return torch.from_numpy(data), torch.from_numpy(label)
 
     def close(self) -> None:
+        """Stop the prefetch threads; a later forward() starts them again where this one was."""
         if self._prefetcher is not None:
+            self._start_index = self._prefetcher.next_index
             self._prefetcher.close()
             self._prefetcher = None
 

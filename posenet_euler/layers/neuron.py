@@ -2,7 +2,10 @@
 
 The forward formulas are written so that autograd yields Caffe's backward, including its choice at
 kinks: ReLU/PReLU pass the negative slope at x == 0 (Caffe tests ``x > 0``), AbsVal passes 0 there.
-None of these modify their bottom, so in-place use (top named like the bottom) is safe for autograd.
+None of these modify their bottom, so in-place use (top named like the bottom) is safe for autograd --
+with one exception that cannot be observed: an in-place ReLU whose bottom is, right now, the fresh
+output of a convolution (see ``ReLULayer.forward``) overwrites it, as Caffe does and as hand-written
+PyTorch does with ``relu(inplace=True)``; that saves a blob-sized allocation and write per ReLU.
 """
 from __future__ import annotations
 
@@ -19,17 +22,38 @@ class _Neuron(Layer):
     NUM_TOP = (1, 1)
 
 
+# Autograd nodes whose output they do not keep for backward: overwriting that output is safe.
+_FRESH_OUTPUT_NODES = frozenset({"ConvolutionBackward0", "MkldnnConvolutionBackward0",
+                                 "CudnnConvolutionBackward0"})
+
+
 @register("ReLU")
 class ReLULayer(_Neuron):
+    allow_inplace = True    # False: never overwrite the bottom (tests compare both)
+
     def setup(self, bottom_shapes):
         self.negative_slope = float(self.param.relu_param.negative_slope)
+        self.in_place = len(self.param.top) == 1 and self.param.top[0] == self.param.bottom[0]
         return [bottom_shapes[0]]
+
+    def _may_overwrite(self, x) -> bool:
+        # Only a top named like its bottom, only while autograd records (so a layer that read the
+        # blob before and kept it for its backward would be caught by autograd's version check,
+        # never silently wrong), and only when the bottom is a convolution's own fresh output: not
+        # a view, not a blob the caller fed, not one shared with a Split. Under torch.compile the
+        # out-of-place form is traced (inductor fuses it anyway).
+        if not (self.allow_inplace and self.in_place and self.negative_slope == 0.0):
+            return False
+        if not (torch.is_grad_enabled() and x.requires_grad) or torch.compiler.is_compiling():
+            return False
+        return type(x.grad_fn).__name__ in _FRESH_OUTPUT_NODES
 
     def forward(self, x):
         # torch.relu / leaky_relu keep NaN like Caffe's std::max, and their gradient at exactly 0
-        # (0, resp. negative_slope) is Caffe's (bottom > 0) + slope * (bottom <= 0).
+        # (0, resp. negative_slope) is Caffe's (bottom > 0) + slope * (bottom <= 0); relu_'s
+        # backward (from its result) is the same.
         if self.negative_slope == 0.0:
-            return torch.relu(x)
+            return torch.relu_(x) if self._may_overwrite(x) else torch.relu(x)
         return F.leaky_relu(x, self.negative_slope)
 
 
@@ -106,7 +130,8 @@ class DropoutLayer(_Neuron):
         # A private stream, seeded from the net's generator, keeps masks reproducible per seed and
         # independent of how many other layers draw random numbers at forward time.
         seed = int(torch.randint(0, 2 ** 62, (1,), generator=self.ctx.generator).item())
-        self._gen_seed = seed
+        # Each rank of a multi-process run draws its own masks, as each Caffe solver does.
+        self._gen_seed = (seed + 7919 * self.ctx.rank) % 2 ** 63
         self._gens: dict = {}
         return [bottom_shapes[0]]
 
@@ -119,11 +144,21 @@ class DropoutLayer(_Neuron):
             self._gens[key] = g
         return g
 
+    def _mask(self, x):
+        if torch.compiler.is_compiling():
+            # A torch.Generator is opaque to dynamo (a graph break inside Net.forward's loop
+            # would leave the whole net uncompiled), so compiled graphs draw from torch's global
+            # RNG: same distribution, another stream (FastPath logs this).
+            keep = torch.empty_like(x).bernoulli_(1.0 - self.ratio)
+        else:
+            keep = torch.empty_like(x).bernoulli_(1.0 - self.ratio,
+                                                  generator=self._generator(x.device))
+        return keep.mul_(self.scale)
+
     def forward(self, x):
         if self.phase != "TRAIN" or self.ratio == 0.0:
             return x
-        keep = torch.empty_like(x).bernoulli_(1.0 - self.ratio, generator=self._generator(x.device))
-        return x * (keep * self.scale)
+        return x * self._mask(x)
 
 
 @register("Exp")

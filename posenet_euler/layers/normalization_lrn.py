@@ -5,14 +5,84 @@ y = x * scale^-beta.  WITHIN_CHANNEL: Caffe composes it from an AVE Pooling of x
 (n-1)/2, stride 1) and a Power layer with shift 1, so there scale = 1 + alpha * mean and ``k`` is
 ignored.  With that pad and stride every window's clipped size is n*n, so torch's count_include_pad
 average is exactly Caffe's.
+
+ACROSS_CHANNELS runs as one autograd Function with Caffe's own backward
+(CrossChannelBackward: dx = dy * scale^-beta - 2 alpha beta / n * x * window_sum(dy * y / scale)):
+autograd through the elementwise formula costs about four times as many passes over the blob and
+a second ``pow``.  The channel-window sum is a 1x1 convolution with a 0/1 band matrix for narrow
+blobs (one GEMM) and shifted in-place adds for wide ones; both sum the same n terms exactly once.
+It is computed in float32 (float64 for float64 blobs) even under autocast (sums of squares in bf16/fp16 lose the scale).
 """
 from __future__ import annotations
 
+import torch
 import torch.nn.functional as F
 
 from .base import Layer, register
 
 ACROSS_CHANNELS, WITHIN_CHANNEL = 0, 1
+_BAND_MAX_CHANNELS = 256     # above, C^2 multiply-adds per pixel cost more than n shifted adds
+
+
+def band_matrix(channels: int, size: int, weight: float, dtype=torch.float32, device=None):
+    """(C, C, 1, 1) weights of the 1x1 convolution that sums a channel window of ``size``."""
+    i = torch.arange(channels, device=device)
+    band = (i[:, None] - i[None, :]).abs() <= (size - 1) // 2
+    return (band.to(dtype) * weight)[:, :, None, None].contiguous()
+
+
+def channel_window_sum(t: torch.Tensor, size: int, weight: float = 1.0,
+                       band: torch.Tensor | None = None) -> torch.Tensor:
+    """weight * sum_{|d| <= (size-1)/2} t[:, c + d], zeros beyond the channel range (4-D ``t``).
+    ``weight`` multiplies each term as Caffe pre-multiplies alpha / size into the squares;
+    ``band`` is ``band_matrix(C, size, weight)`` when the caller keeps one."""
+    c = t.shape[1]
+    half = (size - 1) // 2
+    if half > 0 and c <= _BAND_MAX_CHANNELS:
+        if band is None or band.shape[0] != c or band.dtype != t.dtype or t.dtype == torch.float64:
+            band = band_matrix(c, size, weight, t.dtype, t.device)   # float64: alpha/n in double
+        with torch.autocast(device_type=t.device.type, enabled=False):
+            return F.conv2d(t, band)
+    out = t.clone()
+    for d in range(1, min(half, c - 1) + 1):
+        out[:, d:] += t[:, :-d]
+        out[:, :-d] += t[:, d:]
+    if weight != 1.0:
+        out.mul_(weight)
+    return out
+
+
+class _CrossChannelLRN(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, size: int, alpha: float, beta: float, k: float, band=None, band_ones=None):
+        xf = x if x.dtype in (torch.float32, torch.float64) else x.float()
+        scale = channel_window_sum(xf * xf, size, alpha / size, band)
+        scale.add_(k)
+        p = scale.pow(-beta)
+        y = xf * p
+        # y itself is not saved (recomputed in backward): a saved tensor that is also the output
+        # would alias it, which torch.compile refuses.
+        ctx.save_for_backward(xf, scale, p, band_ones)
+        ctx.size, ctx.coeff = size, 2.0 * alpha * beta / size
+        ctx.in_dtype = x.dtype
+        return y.to(x.dtype)
+
+    @staticmethod
+    def backward(ctx, dy):
+        xf, scale, p, band_ones = ctx.saved_tensors
+        dy = dy.to(xf.dtype)
+        t = xf * p
+        t.mul_(dy).div_(scale)
+        w = channel_window_sum(t, ctx.size, 1.0, band_ones)
+        dx = dy * p
+        dx.addcmul_(xf, w, value=-ctx.coeff)
+        return dx.to(ctx.in_dtype), None, None, None, None, None, None
+
+
+def lrn_across_channels(x: torch.Tensor, size: int, alpha: float, beta: float, k: float,
+                        band: torch.Tensor | None = None):
+    """Caffe's ACROSS_CHANNELS LRN of a 4-D tensor, with Caffe's backward."""
+    return _CrossChannelLRN.apply(x, size, alpha, beta, k, band, None)
 
 
 @register("LRN")
@@ -33,19 +103,24 @@ class LRNLayer(Layer):
         if len(shape) != 4:
             raise self.error(f"input must have 4 axes (num, channels, height, width); bottom "
                              f"'{self.param.bottom[0]}' has shape {shape}")
+        if self.region == ACROSS_CHANNELS and shape[1] <= _BAND_MAX_CHANNELS and self.size > 1:
+            # Follows the net's .to(device/dtype); not a Caffe blob, so neither saved nor learned.
+            self.register_buffer("band", band_matrix(shape[1], self.size, self.alpha / self.size),
+                                 persistent=False)
+            self.register_buffer("band_ones", band_matrix(shape[1], self.size, 1.0),
+                                 persistent=False)
+        else:
+            self.band = self.band_ones = None
         return [shape]
 
     def forward(self, x):
         if x.dim() != 4:
             raise self.error(f"input must have 4 axes (num, channels, height, width), got shape "
                              f"{tuple(x.shape)}")
-        sq = x * x
         if self.region == ACROSS_CHANNELS:
-            # Average over a channel window of n with zero padding, i.e. the windowed sum / n.
-            mean = F.avg_pool3d(sq.unsqueeze(1), (self.size, 1, 1), stride=1,
-                                padding=(self.pre_pad, 0, 0), count_include_pad=True).squeeze(1)
-            scale = mean * self.alpha + self.k
-        else:
-            mean = F.avg_pool2d(sq, self.size, stride=1, padding=self.pre_pad, count_include_pad=True)
-            scale = mean * self.alpha + 1.0
+            return _CrossChannelLRN.apply(x, self.size, self.alpha, self.beta, self.k, self.band,
+                                          self.band_ones)
+        sq = x * x
+        mean = F.avg_pool2d(sq, self.size, stride=1, padding=self.pre_pad, count_include_pad=True)
+        scale = mean * self.alpha + 1.0
         return x * scale.pow(-self.beta)

@@ -110,6 +110,7 @@ class PoolingLayer(Layer):
             raise self.error("STOCHASTIC pooling is not supported in the TRAIN phase (its random "
                              "sampling is not reproduced); use MAX or AVE, or the TEST phase")
         self._plans: dict = {}
+        self.want_mask = len(self.param.top) > 1   # read in forward: no protobuf access there
         out = shape[:2] + self._out_hw(shape[2], shape[3])
         return [out] * len(self.param.top)
 
@@ -163,7 +164,7 @@ class PoolingLayer(Layer):
         h, w = x.shape[2], x.shape[3]
         plan = self._plan(h, w, x.dtype, x.device)
         k, s, p = plan["k"], plan["s"], plan["p"]
-        want_mask = len(self.param.top) > 1
+        want_mask = self.want_mask
         if self.method == MAX:
             if plan["torch"] is not None:
                 res = F.max_pool2d(x, k, s, p, ceil_mode=plan["torch"], return_indices=want_mask)

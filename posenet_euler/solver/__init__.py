@@ -27,11 +27,12 @@ def solver_class(type_name: str) -> type[Solver]:
                           f"{', '.join(SOLVERS)})") from None
 
 
-def get_solver(solver, *, device=None) -> Solver:
+def get_solver(solver, *, device=None, dist=None) -> Solver:
     """The solver for a prototxt path, prototxt text or SolverParameter, chosen by its ``type``
-    (a legacy ``solver_type`` enum is upgraded first, as Caffe does)."""
+    (a legacy ``solver_type`` enum is upgraded first, as Caffe does).  ``dist``: a
+    :class:`posenet_euler.distributed.Group` to make it one rank of a multi-process job."""
     param, source = read_param(solver)
-    return solver_class(param.type)(param, device=device, source=source)
+    return solver_class(param.type)(param, device=device, source=source, dist=dist)
 
 
 __all__ = [

@@ -6,6 +6,14 @@ then ``step(n)`` / ``solve()`` run Caffe's loop: clear the diffs, test when due,
 Caffe's form every ``display`` iterations, ``apply_update()`` (the solver type's job), count the
 iteration, then snapshot / stop as due or as a signal asked.  A non-finite loss raises SolverError
 before its update, so the weights and the snapshots already written stay good.
+
+With ``dist`` (a :class:`posenet_euler.distributed.Group`) the solver is one rank of a
+multi-process job, run the way Caffe's multi-GPU solvers run: each rank's data layers read their
+share of the data; after the ``iter_size`` passes one all-reduce averages the diffs over the ranks
+(before clipping and the update, like Caffe's ``on_gradients_ready``) and carries the loss (the
+ranks' mean is what is smoothed and logged) and every rank's stop / snapshot request, so all ranks
+act on a signal at the same iteration; rank 0 alone tests, logs and writes snapshots, which hold
+every rank's random generators.  Without ``dist`` none of this runs.
 """
 from __future__ import annotations
 
@@ -24,18 +32,22 @@ from ..caffe.io import read_solverstate, write_solverstate, array_to_blob, blob_
 from ..errors import SolverError
 from . import nets as _nets
 from . import snapshot as _snap
+from .ranks import RanksMixin
 from .signals import SolverAction
 
 
-class Solver:
+class Solver(RanksMixin):
     """The loop and the snapshots; subclasses implement :meth:`apply_update`."""
 
     TYPE = "?"
     HISTORY_COPIES = 1   # AdaDelta and Adam keep a second history, after the first, as Caffe
 
-    def __init__(self, solver, *, device=None, source=None):
+    def __init__(self, solver, *, device=None, source=None, dist=None):
         param, source = _nets.read_param(solver, source)
         self.param, self.source = param, source
+        self.dist = dist
+        self.rank, self.world_size = (dist.rank, dist.world_size) if dist else (0, 1)
+        self.is_root = self.rank == 0
         log.info("Initializing solver from parameters: \n" + text_format.MessageToString(param))
         if param.type and self.TYPE != "?" and param.type != self.TYPE:
             log.warning(f"solver type '{param.type}' in the parameters, building a {self.TYPE} "
@@ -46,23 +58,30 @@ class Solver:
             raise SolverError(f"iter_size should be >= 1, got {param.iter_size}")
         self.check_param()
         self.prefix = _nets.snapshot_prefix(param, source)
-        if param.snapshot > 0:
+        if param.snapshot > 0 and self.is_root:
             _nets.check_prefix_writable(self.prefix, source)
         seed = int(param.random_seed)
         if seed < 0:
             seed = int.from_bytes(os.urandom(4), "little")
+        if dist is not None:
+            seed = dist.broadcast_int(seed)
         self.seed = seed
-        torch.manual_seed(seed)
-        np.random.seed(seed % 2 ** 32)
+        # Caffe seeds solver r with random_seed + r; the nets get the same seed on every rank.
+        torch.manual_seed(seed + self.rank)
+        np.random.seed((seed + self.rank) % 2 ** 32)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         root = Path(source).resolve().parent if source else Path.cwd()
-        self.net = _nets.train_net(param, source, seed, root, log.info).to(self.device)
+        shard = {"rank": self.rank, "world_size": self.world_size}
+        self.net = _nets.train_net(param, source, seed, root, log.info, **shard).to(self.device)
         self.test_nets = [n.to(self.device) for n in _nets.test_nets(param, source, seed, root,
-                                                                     log.info)]
+                                                                     log.info, **shard)]
         for t in self.test_nets:
             _nets.share_trained_layers(t, self.net)
         for spec in param.weights:
             self.load_weights(spec)
+        if dist is not None:
+            dist.broadcast_(self.net.learnable_params())   # Caffe's NCCL Broadcast from root
+            log.info(dist.describe(self.net))
         log.info("Solver scaffolding done.")
         self.iter = 0
         self.current_step = 0
@@ -76,6 +95,8 @@ class Solver:
         self._action_function = None
         self._iterations_last = 0
         self._forwards = [0] * (1 + len(self.test_nets))   # per net, for exact resume
+        self._bad_loss: float | None = None      # distributed: a non-finite loss, raised later
+        self._deferred_snapshot = False          # distributed: a snapshot asked for in a test
         self.params = self.net.learnable_params()
         self.history = [torch.zeros_like(p.detach()) for _ in range(self.HISTORY_COPIES)
                         for p in self.params]
@@ -117,20 +138,26 @@ class Solver:
             self._clear_diffs()
             if (p.test_interval and self.iter % p.test_interval == 0
                     and (self.iter > 0 or p.test_initialization)):
-                self.test_all()
+                self._test_all_ranks()
                 if self.requested_early_exit:
                     break
             display = bool(p.display) and self.iter % p.display == 0
             loss = np.float32(0.0)
             for _ in range(p.iter_size):
                 loss += np.float32(self._forward_backward())
+                if self._bad_loss is not None:
+                    break
             loss = float(loss / np.float32(p.iter_size))
+            request = None
+            if self.dist is not None:
+                loss, request = self._reduce_iteration(loss)
             self._update_smoothed_loss(loss, start_iter, p.average_loss)
             if display:
                 self._display()
             self.apply_update()
             self.iter += 1
-            request = self.requested_action()
+            if request is None:
+                request = self.requested_action()
             if (p.snapshot and self.iter % p.snapshot == 0) or request is SolverAction.SNAPSHOT:
                 self.snapshot()
             for cb in self.callbacks:
@@ -159,16 +186,19 @@ class Solver:
                 self.net.forward()
             self._forwards[0] += 1
             loss = float(self.net.loss) if self.net.loss is not None else 0.0
+            if self.dist is not None:
+                loss = float(self.dist.sum(loss)[0]) / self.world_size
             self._update_smoothed_loss(loss, start_iter, p.average_loss)
             log.info(f"Iteration {self.iter}, loss = {log.fmt(self.smoothed_loss)}")
         if p.test_interval and self.iter % p.test_interval == 0:
-            self.test_all()
+            self._test_all_ranks()
         log.info("Optimization Done.")
 
     # -- one iteration ----------------------------------------------------------------------------
     def _clear_diffs(self) -> None:
         for q in self.params:
             q.grad = None
+        self._bad_loss = None
 
     def _forward_backward(self) -> float:
         self.net.forward()
@@ -178,7 +208,10 @@ class Solver:
             return 0.0
         value = float(loss.detach())
         if not math.isfinite(value):
-            self._non_finite(value)
+            if self.dist is None:
+                self._non_finite(value)
+            self._bad_loss = value   # every rank stops at the all-reduce, none updates
+            return value
         if loss.requires_grad:
             loss.backward()
         return value
@@ -212,8 +245,10 @@ class Solver:
         log.info(f"Iteration {self.iter} ({log.fmt(per_s)} iter/s, {log.fmt(lapse)}s/"
                  f"{self.param.display} iters), loss = {log.fmt(self.smoothed_loss)}")
         self._timer, self._iterations_last = now, self.iter
-        self._log_outputs(self.net, [self.net.blobs[o].detach() for o in self.net.outputs],
-                          "Train")
+        values = [self.net.blobs[o].detach() for o in self.net.outputs]
+        if self.dist is not None:
+            values = self.dist.mean(values)
+        self._log_outputs(self.net, values, "Train")
 
     @staticmethod
     def _log_outputs(net, values, kind: str) -> None:
@@ -243,7 +278,10 @@ class Solver:
             request = self.requested_action()
             while request is not SolverAction.NONE:
                 if request is SolverAction.SNAPSHOT:
-                    self.snapshot()
+                    if self.dist is not None:
+                        self._deferred_snapshot = True   # a collective: after the test
+                    else:
+                        self.snapshot()
                 elif request is SolverAction.STOP:
                     self.requested_early_exit = True
                 request = self.requested_action()
@@ -272,29 +310,38 @@ class Solver:
 
     # -- snapshots --------------------------------------------------------------------------------
     def snapshot(self) -> str:
-        """Write the model, our resume file, then the solver state; returns the state's path."""
+        """Write the model, our resume file, then the solver state; returns the state's path.
+
+        Distributed, every rank calls it (its random generators go into rank 0's resume file) and
+        rank 0 alone writes."""
         fmt = self.param.snapshot_format
+        h5 = fmt == caffe_pb2.SolverParameter.HDF5
+        model = _snap.snapshot_filename(self.prefix, self.iter,
+                                        ".caffemodel.h5" if h5 else ".caffemodel")
+        path = _snap.snapshot_filename(self.prefix, self.iter,
+                                       ".solverstate.h5" if h5 else ".solverstate")
+        rng = _snap.capture_rng([self.net, *self.test_nets])
+        info = {"iter": self.iter, "forwards": list(self._forwards), "rng": rng}
+        if self.dist is not None:
+            rngs = self.dist.gather(rng)
+            if not self.is_root:
+                self.last_snapshot = path
+                return path
+            info.update(world_size=self.world_size, rank_rng=rngs)
         if self.param.snapshot_diff:
             log.warning("snapshot_diff is not supported: the snapshot holds the weights only")
-        if fmt == caffe_pb2.SolverParameter.HDF5:
-            model = _snap.snapshot_filename(self.prefix, self.iter, ".caffemodel.h5")
+        if h5:
             log.info(f"Snapshotting to HDF5 file {model}")
             self.net.save(model, fmt="h5")
         else:
-            model = _snap.snapshot_filename(self.prefix, self.iter, ".caffemodel")
             log.info(f"Snapshotting to binary proto file {model}")
             self.net.save(model, fmt="binary")
         state = caffe_pb2.SolverState(iter=self.iter, learned_net=model,
                                       current_step=self.current_step)
         for h in self.history:
             state.history.append(array_to_blob(h.detach().cpu().numpy()))
-        h5 = fmt == caffe_pb2.SolverParameter.HDF5
-        path = _snap.snapshot_filename(self.prefix, self.iter,
-                                       ".solverstate.h5" if h5 else ".solverstate")
         # The resume file first: a solverstate on disk then always has its companion.
-        _snap.write_resume(_snap.resume_path(path), {
-            "iter": self.iter, "forwards": list(self._forwards),
-            "rng": _snap.capture_rng([self.net, *self.test_nets])})
+        _snap.write_resume(_snap.resume_path(path), info)
         kind = "HDF5 file" if h5 else "binary proto file"
         log.info(f"Snapshotting solver state to {kind} {path}")
         write_solverstate(path, state, format="h5" if h5 else "binary")
@@ -324,6 +371,8 @@ class Solver:
                     raise SolverError(f"{state_file}: history blob {i} has {a.size} values, the "
                                       f"parameter it belongs to has shape {tuple(h.shape)}")
                 h.copy_(torch.from_numpy(a.reshape(tuple(h.shape))))
+        if self.dist is not None:
+            self._check_same_restore(state_file)
         info = _snap.read_resume(_snap.resume_path(state_file))
         if info is None:
             log.info("No resume file next to the solver state: data layers start from their "
@@ -333,16 +382,28 @@ class Solver:
             raise SolverError(f"{_snap.resume_path(state_file)} is for iteration {info.get('iter')}"
                               f" but {state_file} for {self.iter}")
         forwards = [int(n) for n in info.get("forwards", [])]
+        written_by = int(info.get("world_size", 1))
+        if written_by != self.world_size:
+            log.warning(f"{state_file} was written by a run of {written_by} process(es), this one "
+                        f"has {self.world_size}: each rank's data layers go on from batch "
+                        f"{forwards[0] if forwards else 0} of its own share, so the data order "
+                        f"differs from the original run's")
+        rng = info.get("rng")
+        ranks = info.get("rank_rng")
+        if self.rank and isinstance(ranks, list) and len(ranks) == self.world_size:
+            rng = ranks[self.rank]
         nets = [self.net, *self.test_nets]
         for i, (net, n) in enumerate(zip(nets, forwards)):
+            if i and not self.is_root:
+                continue   # test nets run on rank 0 only; the counts are rank 0's
             if n < self._forwards[i]:
                 log.warning(f"net #{i} has already read {self._forwards[i]} batches, more than the "
                             f"{n} of the snapshot: its data layers cannot go back; restore into a "
                             f"fresh solver for an exact resume")
             _snap.skip_batches(net, n - self._forwards[i])
             self._forwards[i] = max(self._forwards[i], n)
-        if "rng" in info:
-            _snap.restore_rng(nets, info["rng"])
+        if rng is not None:
+            _snap.restore_rng(nets, rng)
 
     def skip_batches(self, n: int, net_id: int = 0) -> None:
         """Advance the data layers of the train net (``net_id`` 0) or test net ``net_id - 1``."""

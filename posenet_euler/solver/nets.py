@@ -79,7 +79,7 @@ def _merge_state(phase, net_param, override) -> caffe_pb2.NetState:
     return state
 
 
-def train_net(param, source, seed, root, log):
+def train_net(param, source, seed, root, log, rank=0, world_size=1):
     """Caffe's InitTrainNet: exactly one of net, net_param, train_net, train_net_param."""
     given = [f for f in ("net", "net_param", "train_net", "train_net_param") if param.HasField(f)]
     if len(given) != 1:
@@ -96,21 +96,23 @@ def train_net(param, source, seed, root, log):
         net_param = read_net_param(str(path))
     state = _merge_state(caffe_pb2.TRAIN, net_param,
                          param.train_state if param.HasField("train_state") else None)
-    return _make(net_param, state, seed, path, root)
+    return _make(net_param, state, seed, path, root, rank, world_size)
 
 
-def _make(net_param, state, seed, path, root):
+def _make(net_param, state, seed, path, root, rank=0, world_size=1):
     net_param.state.CopyFrom(state)
     phase = "TRAIN" if state.phase == caffe_pb2.TRAIN else "TEST"
     # The resolved path (not the message) lets the net name its file in errors and resolve data
     # sources next to it; the merged state is passed explicitly.
     model = str(path) if path is not None else net_param
+    # rank / world_size let the data layers read their share in TRAIN (Caffe's Skip); the seed is
+    # the same on every rank, so fillers and shuffles agree and the ranks split one data stream.
     net = Net(model, phase=phase, stages=list(state.stage), level=int(state.level), seed=seed,
-              root=root)
+              root=root, rank=rank, world_size=world_size)
     return net
 
 
-def test_nets(param, source, seed, root, log):
+def test_nets(param, source, seed, root, log, rank=0, world_size=1):
     """Caffe's InitTestNets: test_net_param, then test_net files, then copies of the generic net."""
     generic = int(param.HasField("net")) + int(param.HasField("net_param"))
     if generic > 1:
@@ -144,7 +146,7 @@ def test_nets(param, source, seed, root, log):
         state = _merge_state(caffe_pb2.TEST, net_param,
                              param.test_state[i] if len(param.test_state) else None)
         log(f"Creating test net (#{i}) specified by {label}")
-        nets.append(_make(net_param, state, seed + 1 + i, path, root))
+        nets.append(_make(net_param, state, seed + 1 + i, path, root, rank, world_size))
     return nets
 
 

@@ -1,0 +1,72 @@
+"""The mean-pose baseline: always predict the training set's mean position and mean rotation.
+
+A regressor that does not beat it has learnt nothing about the image.  The mean rotation is the
+quaternion average of Markley et al. (2007): the principal eigenvector of Σ q qᵀ, which is
+insensitive to the q / −q double cover.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from . import geometry
+from .conventions import DEFAULT, from_manifest
+from .data.labels import canonical_layout
+from .data.lmdb_reader import LmdbReader
+from .errors import DataError
+from .evaluate import write_text_atomic
+from .metrics import summarize_errors
+
+
+def read_labels(lmdb) -> np.ndarray:
+    """Every Datum's float_data, (N, F), in cursor order."""
+    rows = []
+    with LmdbReader(lmdb) as r:
+        for key, d in r.iter_datums():
+            rows.append(np.asarray(d.float_data, dtype=np.float64))
+    if not rows:
+        raise DataError(f"{lmdb}: empty database")
+    widths = {len(r) for r in rows}
+    if len(widths) != 1:
+        raise DataError(f"{lmdb}: label widths differ between records ({sorted(widths)})")
+    return np.stack(rows)
+
+
+def poses_of(labels: np.ndarray, layout: str, manifest: dict | None) -> tuple[np.ndarray, np.ndarray]:
+    """(positions (N, 3), unit quaternions (N, 4)) of labels in ``layout``."""
+    pos = labels[:, :3]
+    if canonical_layout(layout) == "euler":
+        conv = (from_manifest(manifest) if manifest else None) or DEFAULT
+        return pos, conv.quat_from_label(labels[:, 3:6])
+    return pos, geometry.normalize_quat(labels[:, 3:7])
+
+
+def mean_quaternion(q: np.ndarray) -> np.ndarray:
+    q = geometry.normalize_quat(q)
+    w, v = np.linalg.eigh(q.T @ q)
+    return geometry.normalize_quat(v[:, np.argmax(w)])
+
+
+def mean_pose_baseline(lmdb_dir, out=None) -> dict:
+    """Errors on ``test_lmdb`` of always predicting the mean pose of ``train_lmdb``."""
+    lmdb_dir = Path(lmdb_dir)
+    mpath = lmdb_dir / "manifest.json"
+    manifest = json.loads(mpath.read_text()) if mpath.is_file() else None
+    layout = (manifest or {}).get("label_layout") or ("euler" if read_labels(
+        lmdb_dir / "train_lmdb").shape[1] == 6 else "quaternion")
+    train_pos, train_q = poses_of(read_labels(lmdb_dir / "train_lmdb"), layout, manifest)
+    test_pos, test_q = poses_of(read_labels(lmdb_dir / "test_lmdb"), layout, manifest)
+    mean_pos, mean_q = train_pos.mean(axis=0), mean_quaternion(train_q)
+    pos_err = geometry.position_error(np.broadcast_to(mean_pos, test_pos.shape), test_pos)
+    ori_err = geometry.orientation_error_deg(np.broadcast_to(mean_q, test_q.shape), test_q)
+    summary = summarize_errors(pos_err, ori_err)
+    summary.update({"model": "mean_pose_baseline", "lmdb": str(lmdb_dir / "test_lmdb"),
+                    "label_layout": layout, "mean_position": mean_pos.tolist(),
+                    "mean_quaternion_wxyz": mean_q.tolist()})
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary

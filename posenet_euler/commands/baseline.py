@@ -1,0 +1,30 @@
+"""``posenet-euler baseline``: the error of always predicting the mean training pose."""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def register(sub):
+    p = sub.add_parser("baseline", help="errors of always predicting the mean training pose",
+                       description="Evaluate the mean-pose baseline on a scene's test split and "
+                                   "write runs/<scene>/mean_pose_baseline/summary.json.")
+    p.add_argument("scene", help="scene name")
+    p.add_argument("--model", default="posenet_euler",
+                   help="whose LMDB to read (its size and label layout; default posenet_euler)")
+    p.add_argument("--runs", default="runs")
+    p.add_argument("--data", default="data")
+    p.set_defaults(func=run, _parser=p)
+
+
+def run(args) -> int:
+    from .. import experiment
+    from ..baseline import mean_pose_baseline
+    from ..evaluate import summary_lines
+
+    spec = experiment.model_spec(args.model)
+    db = experiment.ensure_lmdb(args.scene, spec, args.data)
+    out = Path(args.runs) / Path(args.scene).name / "mean_pose_baseline"
+    s = mean_pose_baseline(db, out)
+    for line in summary_lines(s):
+        print(f"mean pose baseline: {line}")
+    return 0

@@ -1,0 +1,220 @@
+"""One experiment of the paper: scene → LMDB → train a model of caffe_models/ → evaluate.
+
+A run lives in ``runs/<scene>/<model>[-<tag>]/``: the resolved ``train_val.prototxt`` and
+``solver.prototxt`` that were trained, ``deploy.prototxt``, ``train.log`` (Caffe's format),
+``snapshots/``, ``run.json`` (what ran: scene, model, LMDB, weights, git commit, command) and the
+evaluation's ``summary.json`` / ``per_frame.csv`` / plots.  Each model folder may carry a
+``model.json`` naming the label layout and image size its LMDB needs.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from google.protobuf import text_format
+
+from . import log
+from .caffe.io import read_net_param, read_solver_param
+from .errors import ConfigError
+from .evaluate import write_text_atomic
+
+DEFAULT_RESIZE = "455x256"
+
+
+def models_root() -> Path:
+    """``caffe_models/``: $POSENET_EULER_MODELS, else ./caffe_models, else the source checkout's."""
+    env = os.environ.get("POSENET_EULER_MODELS")
+    for cand in ([Path(env)] if env else []) + [Path("caffe_models"),
+                                                 Path(__file__).resolve().parents[1] / "caffe_models"]:
+        if cand.is_dir():
+            return cand
+    raise ConfigError("no caffe_models/ folder found (set POSENET_EULER_MODELS)")
+
+
+@dataclass
+class ModelSpec:
+    name: str
+    folder: Path
+    layout: str = "euler"
+    resize: str = DEFAULT_RESIZE
+
+    @property
+    def train_val(self) -> Path:
+        return self.folder / "train_val.prototxt"
+
+    @property
+    def deploy(self) -> Path:
+        return self.folder / "deploy.prototxt"
+
+    @property
+    def solver(self) -> Path:
+        return self.folder / "solver.prototxt"
+
+
+def model_spec(name: str) -> ModelSpec:
+    folder = models_root() / name
+    if not (folder / "train_val.prototxt").is_file():
+        known = sorted(p.name for p in models_root().iterdir() if (p / "train_val.prototxt").is_file())
+        raise ConfigError(f"model '{name}': no {folder}/train_val.prototxt (models: {', '.join(known)})")
+    spec = ModelSpec(name, folder)
+    meta = folder / "model.json"
+    if meta.is_file():
+        d = json.loads(meta.read_text())
+        spec.layout = d.get("label_layout", spec.layout)
+        spec.resize = d.get("resize", spec.resize)
+    return spec
+
+
+def lmdb_dir(data_root, scene: str, spec: ModelSpec) -> Path:
+    """``data/lmdb/<scene>`` for the paper's 455×256 Euler labels; other sizes and layouts get a
+    suffix (``synthetic_80x60``, ``fire_quaternion``) so every model finds its own."""
+    name = scene
+    if spec.resize != DEFAULT_RESIZE:
+        name += f"_{spec.resize}"
+    if spec.layout != "euler":
+        name += "_quaternion"
+    return Path(data_root) / "lmdb" / name
+
+
+def ensure_lmdb(scene: str, spec: ModelSpec, data_root="data", workers: int | None = None) -> Path:
+    """Build the scene's LMDB for this model unless a complete one is there."""
+    from .data.lmdb_writer import BuildOptions, build_scene
+    from .data.scenes import load_scene
+
+    out = lmdb_dir(data_root, scene, spec)
+    if (out / "manifest.json").is_file():
+        return out
+    log.info(f"Building {out} from scene '{scene}' ({spec.resize}, {spec.layout} labels)")
+    build_scene(load_scene(scene, data_root), out,
+                BuildOptions(layout=spec.layout, resize=spec.resize, workers=workers),
+                command=f"posenet-euler lmdb {scene} --resize {spec.resize} --layout {spec.layout} "
+                        f"--out {out}")
+    return out
+
+
+def git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
+                             cwd=Path(__file__).resolve().parents[1])
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+@dataclass
+class Run:
+    scene: str
+    spec: ModelSpec
+    folder: Path
+    lmdb: Path
+    max_iter: int
+
+    @property
+    def solver(self) -> Path:
+        return self.folder / "solver.prototxt"
+
+    @property
+    def final_weights(self) -> Path:
+        return self.folder / "snapshots" / f"{self.spec.name}_iter_{self.max_iter}.caffemodel"
+
+
+def prepare(scene: str, model: str, *, runs="runs", data="data", tag: str | None = None,
+            iterations: int | None = None, position_weight: float = 1.0,
+            orientation_weight: float | None = None, seed: int | None = None,
+            workers: int | None = None) -> Run:
+    """Write a run folder whose solver and net point at the scene's LMDB."""
+    from .data.lmdb_reader import LmdbReader
+    from .models import set_loss_weights, retarget_data
+
+    spec = model_spec(model)
+    db = ensure_lmdb(scene, spec, data, workers)
+    scene = Path(scene).name if os.sep in str(scene) else scene
+    folder = Path(runs) / scene / (model + (f"-{tag}" if tag else ""))
+    (folder / "snapshots").mkdir(parents=True, exist_ok=True)
+    net = read_net_param(spec.train_val)
+    retarget_data(net, str(db / "train_lmdb"), str(db / "test_lmdb"), str(db / "mean.binaryproto"))
+    if orientation_weight is not None or position_weight != 1.0:
+        set_loss_weights(net, position=position_weight,
+                         orientation=1.0 if orientation_weight is None else orientation_weight)
+    write_text_atomic(folder / "train_val.prototxt", text_format.MessageToString(net))
+    write_text_atomic(folder / "deploy.prototxt", spec.deploy.read_text())
+    solver = read_solver_param(spec.solver)
+    solver.ClearField("train_net")
+    solver.ClearField("train_net_param")
+    solver.ClearField("net_param")
+    solver.net = str(folder / "train_val.prototxt")
+    solver.snapshot_prefix = str(folder / "snapshots" / spec.name)
+    if iterations is not None:
+        solver.max_iter = int(iterations)
+    if seed is not None:
+        solver.random_seed = int(seed)
+    test_batch = [lp.data_param.batch_size for lp in net.layer
+                  if lp.type == "Data" and any(r.phase == 1 for r in lp.include)]
+    if test_batch and len(solver.test_iter):
+        with LmdbReader(db / "test_lmdb") as r:
+            n_test = len(r)
+        del solver.test_iter[:]
+        solver.test_iter.append(max(1, math.ceil(n_test / test_batch[0])))
+    write_text_atomic(folder / "solver.prototxt", text_format.MessageToString(solver))
+    info = {"scene": scene, "model": model, "lmdb": str(db), "label_layout": spec.layout,
+            "resize": spec.resize, "max_iter": solver.max_iter, "base_lr": solver.base_lr,
+            "solver_type": solver.type, "position_weight": position_weight,
+            "orientation_weight": orientation_weight, "git_commit": git_commit(),
+            "command": " ".join(sys.argv), "created": _dt.datetime.now().isoformat(timespec="seconds")}
+    write_text_atomic(folder / "run.json", json.dumps(info, indent=2) + "\n")
+    return Run(scene, spec, folder, db, solver.max_iter)
+
+
+def train(run: Run, weights: str | None = None, gpu: str | None = None) -> Path:
+    """``posenet-euler train`` on the run's solver, logging to ``train.log`` too."""
+    from .cli import main as cli_main
+
+    argv = ["train", "--solver", str(run.solver), "--progress_seconds", "30"]
+    if weights:
+        argv += ["--weights", weights]
+    if gpu is not None and gpu != "":
+        argv += ["--gpu", str(gpu)]
+    logf = log.add_file(run.folder / "train.log")
+    try:
+        rc = cli_main(argv)
+    finally:
+        log.remove_file(logf)
+    if rc != 0:
+        raise ConfigError(f"training {run.folder} failed (exit {rc}); see {run.folder / 'train.log'}")
+    if not run.final_weights.is_file():
+        raise ConfigError(f"training {run.folder} ended without {run.final_weights}")
+    return run.final_weights
+
+
+def evaluate_run(run: Run, weights: Path | None = None, gpu: str | None = None,
+                 plots: bool = True) -> dict:
+    from .devices import select_device
+    from .evaluate import evaluate, summary_lines, write_results
+
+    res = evaluate(run.folder / "deploy.prototxt", str(weights or run.final_weights),
+                   run.lmdb / "test_lmdb", label=run.spec.layout,
+                   device=select_device(gpu, quiet=True))
+    summary = write_results(res, run.folder, plots=plots)
+    for line in summary_lines(summary):
+        log.info(f"{run.scene}/{run.folder.name}: {line}")
+    return summary
+
+
+def comparison_table(rows: list[tuple[str, dict]], baseline: dict | None = None) -> str:
+    """Markdown: median and mean errors per method, and each median as a share of the baseline's."""
+    head = "| method | median position | median orientation | mean position | mean orientation |"
+    lines = [head, "|---|---|---|---|---|"]
+    for name, s in rows + ([("mean training pose", baseline)] if baseline else []):
+        cells = [f"{s['median_position_m']:.3f} m", f"{s['median_orientation_deg']:.2f}°",
+                 f"{s['mean_position_m']:.3f} m", f"{s['mean_orientation_deg']:.2f}°"]
+        if baseline and s is not baseline:
+            cells[0] += f" ({100 * s['median_position_m'] / baseline['median_position_m']:.0f} %)"
+            cells[1] += f" ({100 * s['median_orientation_deg'] / baseline['median_orientation_deg']:.0f} %)"
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
