@@ -1,31 +1,52 @@
 # posenet-euler: every entry point of the project.
-# `make install` sets up .venv; `make test` runs the suite; `make demo` runs the whole pipeline on the
-# synthetic scene.  TORCH picks the PyTorch build (a CUDA machine: make install TORCH="torch --index-url ...").
+#   make install            .venv with the package and its test extras
+#   make test               the whole test suite (CI runs this)
+#   make demo               synthetic scene -> LMDB -> both small nets -> comparison (CPU, minutes)
+#   make lmdb SCENE=fire    LMDBs of a scene (Euler and quaternion labels, 455x256, mean image)
+#   make train SCENE=fire MODEL=posenet_euler [WEIGHTS=googlenet.caffemodel] [GPU=0]
+#   make reproduce SCENE=fire   LMDB -> Euler net and quaternion baseline -> eval
+#   make table1             the paper's Table 1 beside every run found in runs/
+#   make sweep              β / w2 sensitivity of both losses (small nets)
+#   make bench              benchmarks -> bench/results.json
+# TORCH picks the PyTorch build: on a CUDA machine, e.g.
+#   make install TORCH="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu128"
 
 PYTHON   ?= python3
 VENV     ?= .venv
 PY       := $(VENV)/bin/python
+CLI      := $(PY) -m posenet_euler
 TORCH    ?= torch==2.13.0
 SCENE    ?= synthetic
 MODEL    ?= posenet_euler
-GPU      ?=
 WEIGHTS  ?=
+GPU      ?=
+ITERS    ?=
 JOBS     ?= 2
 DATA     ?= data
 RUNS     ?= runs
+# β of PoseNet's quaternion loss per scene (caffe_models/README.md: none is published per scene;
+# PoseNet's released prototxt uses 500, inside its indoor 120-750 and outdoor 250-2000 ranges).
+BETA_DEFAULT    ?= 500
+BETA_KingsCollege ?= 500
+BETA            ?= $(or $(BETA_$(SCENE)),$(BETA_DEFAULT))
+SWEEP_ITERS     ?= 1500
+SWEEP_BETAS     ?= 1,10,100,500,2000
+SWEEP_W2        ?= 0.3,1,3
+PAPER_SCENES    := KingsCollege chess fire heads office pumpkin redkitchen stairs
 
 STAMP := $(VENV)/.installed
+GPUFLAG = $(if $(GPU),--gpu $(GPU))
+ITERFLAG = $(if $(ITERS),--iterations $(ITERS))
 
-.PHONY: install test test-fast lmdb synth train demo bench table1 reproduce sweep clean help
+.PHONY: help install test test-fast demo synth lmdb train reproduce table1 sweep bench clean
 
 help:
-	@echo "make install | test | demo | synth | lmdb SCENE=fire | train SCENE=fire MODEL=posenet_euler"
-	@echo "     eval | table1 | reproduce SCENE=fire | sweep | bench | clean"
+	@sed -n '2,13p' Makefile
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/pip install -q --upgrade pip
-	$(VENV)/bin/pip install -q "$(TORCH)"
+	$(VENV)/bin/pip install -q $(TORCH)
 	$(VENV)/bin/pip install -q -e ".[test]"
 	@touch $(STAMP)
 	@echo "installed posenet-euler into $(VENV)"
@@ -37,6 +58,45 @@ test: $(STAMP)
 
 test-fast: $(STAMP)
 	$(PY) -m pytest -n $(JOBS) -q -m "not slow"
+
+$(DATA)/7scenes/synthetic/TrainSplit.txt: | $(STAMP)
+	$(CLI) synth --out $(DATA)/7scenes/synthetic
+
+synth: $(DATA)/7scenes/synthetic/TrainSplit.txt
+
+demo: $(STAMP) synth
+	$(CLI) demo --data $(DATA) --runs $(RUNS) $(GPUFLAG) $(ITERFLAG)
+
+lmdb: $(STAMP) $(if $(filter synthetic,$(SCENE)),synth)
+	$(CLI) lmdb $(SCENE) --data $(DATA) --out $(DATA)/lmdb/$(SCENE)
+	$(CLI) lmdb $(SCENE) --data $(DATA) --layout quaternion --out $(DATA)/lmdb/$(SCENE)_quaternion
+
+train: $(STAMP) $(if $(filter synthetic,$(SCENE)),synth)
+	$(CLI) run $(SCENE) --model $(MODEL) --data $(DATA) --runs $(RUNS) $(GPUFLAG) $(ITERFLAG) \
+	    $(if $(WEIGHTS),--weights $(WEIGHTS)) \
+	    $(if $(findstring quaternion,$(MODEL)),--beta $(BETA))
+
+reproduce: $(STAMP) $(if $(filter synthetic,$(SCENE)),synth)
+	$(MAKE) train SCENE=$(SCENE) MODEL=posenet_euler
+	$(MAKE) train SCENE=$(SCENE) MODEL=posenet_quaternion
+	$(CLI) baseline $(SCENE) --data $(DATA) --runs $(RUNS)
+
+# Every paper scene whose data is present and whose runs lack a summary gets reproduced.
+table1: $(STAMP)
+	@for s in $(PAPER_SCENES); do \
+	  if [ -d $(DATA)/7scenes/$$s ] || [ -d $(DATA)/cambridge/$$s ]; then \
+	    [ -f $(RUNS)/$$s/posenet_euler/summary.json ] && [ -f $(RUNS)/$$s/posenet_quaternion/summary.json ] \
+	      || $(MAKE) reproduce SCENE=$$s || exit 1; \
+	  fi; \
+	done
+	$(CLI) table1 --runs $(RUNS)
+
+sweep: $(STAMP) synth
+	$(CLI) sweep $(SCENE) --data $(DATA) --runs $(RUNS) --iterations $(SWEEP_ITERS) \
+	    --betas $(SWEEP_BETAS) --w2 $(SWEEP_W2) $(GPUFLAG)
+
+bench: $(STAMP)
+	$(PY) bench/run.py
 
 clean:
 	rm -rf build *.egg-info .pytest_cache

@@ -23,6 +23,13 @@ per sequence are fixed, so ``n`` only sets how densely a sequence samples its pa
 ``spin`` sequence turns the heading through one full 360 deg from a random start (crossing
 +-180 deg once).
 
+World frame of the pose files.  ``world="z-up"`` (default) writes the room frame above.
+``world="y-down"`` writes every pose as ``W @ T`` with the fixed rotation :data:`Y_DOWN` (world
+x = -room y, y = -room z, z = room x: the frame of a camera at heading, pitch and roll 0, vertical
+axis y pointing down), as 7-Scenes' world is its first camera frame; the images are the same.  In
+that frame the heading is a turn about world y, so the paper's Z-Y'-X'' labels put it into pitch,
+which locks at +-90 deg, as on real handheld 7-Scenes data; in z-up it is the yaw, which wraps.
+
 Default scene: 4 train x 300 + 2 test x 200 = 1600 frames (seq-01..04 train, seq-05..06 test);
 ``include_spin`` adds seq-07 (360 frames), listed in no split file unless ``spin_split`` says so.
 
@@ -54,6 +61,15 @@ HEADING_HALF, PITCH_HALF, ROLL_HALF = 60.0, 15.0, 5.0      # degrees
 KINECT = dict(fx=585.0, fy=585.0, cx=320.0, cy=240.0, width=640, height=480)
 DEFAULT_FRAMES = {"train": 300, "test": 200, "spin": 360}
 _KIND_CODE = {"train": 1, "test": 2, "spin": 3}
+WORLDS = ("z-up", "y-down")
+# Room coordinates -> y-down world coordinates; entries 0/+-1 so W.T @ (W @ T) is exact.
+Y_DOWN = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+_WORLD_TEXT = {
+    "z-up": "z-up, metres; floor at z=0; heading 0 looks along +x",
+    "y-down": ("y-down, metres: the room's z-up frame rotated by world_rotation (world x = -room y, "
+               "y = -room z (down), z = room x), i.e. the frame of a camera at heading 0; floor at "
+               "y=0, heading 0 looks along +z"),
+}
 # Cycles per sequence of (x, y, heading, z-wobble, pitch, roll); incommensurate so each path fills
 # its box; further sequences reuse a row at a scaled rate.
 _TRAIN_CYCLES = 1.2 * np.array([[5.23, 7.41, 8.87, 1.31, 2.71, 3.37],
@@ -75,6 +91,35 @@ def camera_height(x, y):
     """Camera height (m) over floor position (x, y): a smooth field spanning about 0.5 m."""
     dx, dy = x - REGION_CENTER[0], y - REGION_CENTER[1]
     return REGION_CENTER[2] + 0.22 * np.sin(1.4 * dx + 0.5) * np.cos(1.2 * dy - 0.4)
+
+
+def world_rotation(world: str = "z-up") -> np.ndarray:
+    """The 3x3 rotation taking room (z-up) coordinates to those of the pose files' world frame."""
+    if world not in WORLDS:
+        raise ConfigError(f"synth: world must be one of {', '.join(WORLDS)} (got {world!r})")
+    return Y_DOWN.copy() if world == "y-down" else np.eye(3)
+
+
+def to_world(T, world: str = "z-up") -> np.ndarray:
+    """Room-frame camera-to-world poses (..., 4, 4) as written in ``world``: ``W @ T``."""
+    T = np.asarray(T, float)
+    if world == "z-up":
+        world_rotation(world)
+        return T.copy()
+    W = np.eye(4)
+    W[:3, :3] = world_rotation(world)
+    return W @ T
+
+
+def from_world(T, world: str = "z-up") -> np.ndarray:
+    """Inverse of :func:`to_world`: pose files' poses back in the room frame the renderer uses."""
+    T = np.asarray(T, float)
+    if world == "z-up":
+        world_rotation(world)
+        return T.copy()
+    W = np.eye(4)
+    W[:3, :3] = world_rotation(world)
+    return W.T @ T
 
 
 def pose_matrix(position, heading, pitch, roll):
@@ -379,12 +424,14 @@ def _frame_counts(frames_per_sequence):
 def render_scene(out_dir, seed: int = 0, train_sequences: int = 4, test_sequences: int = 2,
                  frames_per_sequence=None, width: int = 640, height: int = 480, workers: int = 2,
                  include_spin: bool = False, spin_split: str | None = None, overwrite: bool = False,
-                 progress=None, scale: float = 0.5) -> dict:
+                 progress=None, scale: float = 0.5, world: str = "z-up") -> dict:
     """Render the synthetic room as a 7-Scenes scene folder at ``out_dir``; returns a summary.
 
     ``frames_per_sequence``: an int for every sequence or a dict by kind (default train 300, test
     200, spin 360).  Sequences are numbered train first, then test, then spin (seq-01, ...); the
     spin sequence is listed in no split file unless ``spin_split`` is 'train' or 'test'.
+    ``world``: the pose files' world frame, "z-up" (the room's) or "y-down" (``W @ T``, see the
+    module text); each frame is rendered from its pose file's text taken back to the room frame.
     Rendering goes to ``<out_dir>.tmp-XXXX`` beside it and is renamed into place only when
     complete; an existing ``out_dir`` is replaced only with ``overwrite=True``.
     ``progress(done, total)`` is called after each frame; an exception raised there (or anywhere)
@@ -395,6 +442,7 @@ def render_scene(out_dir, seed: int = 0, train_sequences: int = 4, test_sequence
     counts = _frame_counts(frames_per_sequence)
     if spin_split not in (None, "train", "test"):
         raise ConfigError(f"synth: spin_split must be None, 'train' or 'test' (got {spin_split!r})")
+    W = world_rotation(world)
     if train_sequences < 1 or test_sequences < 0 or width < 1 or height < 1:
         raise ConfigError("synth: need train_sequences >= 1, test_sequences >= 0, a positive size")
     if out.exists() and not overwrite:
@@ -413,9 +461,10 @@ def render_scene(out_dir, seed: int = 0, train_sequences: int = 4, test_sequence
             seq_dir = tmp / f"seq-{number:02d}"
             seq_dir.mkdir()
             for f, T in enumerate(poses):
-                T = _as_written(T)
+                T = _as_written(to_world(T, world))
                 (seq_dir / f"frame-{f:06d}.pose.txt").write_text(_pose_text(T))
-                tasks.append((str(seq_dir / f"frame-{f:06d}.color.png"), T, width, height, scale))
+                tasks.append((str(seq_dir / f"frame-{f:06d}.color.png"), from_world(T, world),
+                              width, height, scale))
             split = kind if kind != "spin" else spin_split
             if split:
                 splits[split].append(f"sequence{number}")
@@ -439,7 +488,9 @@ def render_scene(out_dir, seed: int = 0, train_sequences: int = 4, test_sequence
             "generator": "posenet_euler.synth", "version": GENERATOR_VERSION, "seed": seed,
             "width": width, "height": height, "render_scale": scale,
             "intrinsics": intrinsics(width, height),
-            "world_frame": "z-up, metres; floor at z=0; heading 0 looks along +x",
+            "world": world, "world_frame": _WORLD_TEXT[world],
+            # room coordinates (those of "room" and "region") -> pose-file world coordinates
+            "world_rotation": W.tolist(),
             "camera_frame": "x right, y down, z forward (7-Scenes/OpenCV); pose = camera-to-world",
             "region": {"center": REGION_CENTER.tolist(), "half_xy": REGION_HALF.tolist(),
                        "heading_half_deg": HEADING_HALF, "pitch_half_deg": PITCH_HALF,

@@ -52,7 +52,8 @@ def test_7scenes_round_trip_pixels_and_euler(tmp_path, seven):
     m = lmdb_writer.build_scene(scene, out, _opts(workers=2, chunk=2))
     assert m["splits"]["train"]["count"] == 7 and m["splits"]["test"]["count"] == 3
     assert m["label_layout"] == "euler"
-    assert m["euler_convention"] == "ZYX intrinsic, degrees, camera-to-world, wrapped (-180,180]"
+    assert m["euler_convention"] == conventions.DEFAULT.to_dict()
+    assert m["label_fields"] == ["x", "y", "z", "yaw", "pitch", "roll"]
     assert json.loads((out / "manifest.json").read_text()) == m
     assert conventions.from_manifest(m) == conventions.for_dataset("7scenes")
     by_name = {f.name: f for s in scene.frames.values() for f in s}
@@ -78,6 +79,93 @@ def test_7scenes_round_trip_pixels_and_euler(tmp_path, seven):
     assert train_names != [f.name for f in scene.frames["train"]]      # shuffled ...
     perm = np.random.default_rng(0).permutation(7)
     assert train_names == [scene.frames["train"][i].name for i in perm]  # ... with the seed
+
+
+def _old_euler_label(frame) -> np.ndarray:
+    """The Euler label as the builds before Euler conventions computed it, for any dataset: the
+    ZYX angles of the frame's quaternion as the reader gives it (Cambridge: the file's)."""
+    q = geometry.normalize_quat(np.asarray(frame.quat, np.float64))
+    ang = geometry.wrap_degrees(geometry.quat_to_euler(q))
+    return np.concatenate([frame.position, ang]).astype(np.float32)
+
+
+def _float_bytes(out, split):
+    keys, _, _, floats = read_all(out / f"{split}_lmdb")
+    names = _frames_by_key(out, split)
+    return {names[k.decode()]: np.asarray(fl, np.float32).tobytes() for k, fl in zip(keys, floats)}
+
+
+@pytest.mark.parametrize("maker", [make_7scenes, make_cambridge])
+def test_default_convention_labels_are_todays_bytes(tmp_path, maker):
+    src = maker(tmp_path / "src", train=((1, 6),), test=((2, 4),), size=(16, 12), seed=11)
+    scene = scenes.load_scene(str(src))
+    by_name = {f.name: f for s in scene.frames.values() for f in s}
+    kind = scene.kind
+    outs = {"default": _opts(resize=None, pose_plot=False),
+            "explicit": _opts(resize=None, pose_plot=False, euler_seq="ZYX",
+                              rotation=conventions.for_dataset(kind).rotation)}
+    for name, opts in outs.items():
+        m = lmdb_writer.build_scene(scene, tmp_path / name, opts)
+        assert conventions.from_manifest(m) == conventions.for_dataset(kind)
+        for split in ("train", "test"):
+            got = _float_bytes(tmp_path / name, split)
+            assert got == {n: _old_euler_label(by_name[n]).tobytes() for n in got}, (name, split)
+    for split in ("train", "test"):                   # whole Datums: pixels, labels, keys
+        with LmdbReader(tmp_path / "default" / f"{split}_lmdb") as a, \
+                LmdbReader(tmp_path / "explicit" / f"{split}_lmdb") as b:
+            assert [(k, d.SerializeToString()) for k, d in a.iter_datums()] == \
+                [(k, d.SerializeToString()) for k, d in b.iter_datums()]
+
+
+def test_other_euler_sequence_manifest_report_and_plot(tmp_path, seven, capsys):
+    out = tmp_path / "o"
+    rc = cli.main(["lmdb", str(seven), "--out", str(out), "--resize", "20x16", "--workers", "1",
+                   "--quiet", "--euler-seq", "YXZ", "--rotation", "world-to-camera"])
+    assert rc == 0
+    captured = capsys.readouterr()
+    assert "labels euler Y X' Z'' (YXZ of the world-to-camera rotation)" in captured.out
+    assert "chess train: 7 frames, Euler YXZ intrinsic (Y, X', Z'') of the world-to-camera" \
+        in captured.err                                             # the pose report, logged
+    assert "chess test: 3 frames" in captured.err and "gimbal lock (|X'| > 75 deg)" in captured.err
+    m = json.loads((out / "manifest.json").read_text())
+    conv = conventions.EulerConvention("YXZ", "world-to-camera")
+    assert m["euler_convention"] == conv.to_dict() and conventions.from_manifest(m) == conv
+    assert m["label_fields"] == ["x", "y", "z", "Y", "X'", "Z''"]
+    assert set(m["pose_report"]) == {"train", "test"}
+    rep = m["pose_report"]["train"]
+    assert rep["convention"] == conv.to_dict() and rep["frames"] == 7
+    assert list(rep["angles"]) == ["Y", "X'", "Z''"]
+    assert rep["pairs"] == 5                          # 4 + 3 frames in two sequences
+    assert m["pose_plot"] == "pose_angles.png"
+    assert (out / "pose_angles.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    scene = scenes.load_scene(str(seven))
+    by_name = {f.name: f for s in scene.frames.values() for f in s}
+    for split in ("train", "test"):
+        keys, _, _, floats = read_all(out / f"{split}_lmdb")
+        names = _frames_by_key(out, split)
+        for k, fl in zip(keys, floats):
+            T = np.loadtxt(by_name[names[k.decode()]].source)
+            np.testing.assert_allclose(fl[3:], conv.label_from_matrix(T[:3, :3]).astype(np.float32),
+                                       atol=1e-4)
+            np.testing.assert_allclose(conv.matrix_from_label(fl[3:].astype(np.float64)),
+                                       T[:3, :3], atol=2e-5)
+    # The report is of the frames in file order, whatever order the LMDB holds them in.
+    R = scenes.scene_rotations(scene)[0]["train"]
+    from posenet_euler.pose_report import pose_report
+    want = pose_report(R, conv, sequences=[f.name.split("/")[0] for f in scene.frames["train"]])
+    assert rep == json.loads(json.dumps(want))
+
+
+def test_bad_convention_options(tmp_path, seven):
+    from posenet_euler.errors import ConfigError
+    with pytest.raises(ConfigError, match="ZZX"):
+        lmdb_writer.build_scene(scenes.load_scene(str(seven)), tmp_path / "o",
+                                _opts(euler_seq="ZZX"))
+    with pytest.raises(ConfigError, match="rotation"):
+        _opts(rotation="camera").check()
+    assert not (tmp_path / "o").exists()
+    with pytest.raises(SystemExit):
+        cli.main(["lmdb", str(seven), "--euler-seq", "XYZW"])
 
 
 def test_mean_is_caffe_mean_of_training_images(tmp_path, seven):

@@ -158,3 +158,37 @@ def test_label_layouts():
     assert labels.canonical_layout("PoseNet7") == "quaternion"
     with pytest.raises(ConfigError):
         labels.canonical_layout("matrix")
+
+
+def test_label_vector_under_other_conventions():
+    from scipy.spatial.transform import Rotation
+    from posenet_euler.conventions import EulerConvention, for_dataset
+    rot = Rotation.from_euler("ZYX", [30.0, -20.0, 170.0], degrees=True)
+    q = np.roll(rot.as_quat(), 1)                                   # w x y z
+    for seq in ("YXZ", "xyz", "ZXZ"):
+        v = labels.label_vector([1, 2, 3], q, "euler", EulerConvention(seq))
+        np.testing.assert_allclose(v[3:], rot.as_euler(seq, degrees=True), atol=1e-4)
+        w2c = labels.label_vector([1, 2, 3], q, "euler", EulerConvention(seq, "world-to-camera"))
+        np.testing.assert_allclose(w2c[3:], rot.inv().as_euler(seq, degrees=True), atol=1e-4)
+    # A Cambridge quaternion is world-to-camera: its default labels are its own angles, and the
+    # camera-to-world convention decomposes its inverse.
+    v = labels.label_vector([1, 2, 3], q, "euler", kind="cambridge")
+    assert v.tobytes() == labels.label_vector([1, 2, 3], q, "euler").tobytes()
+    c2w = labels.label_vector([1, 2, 3], q, "euler", for_dataset("cambridge", "ZYX",
+                                                                 "camera-to-world"), "cambridge")
+    np.testing.assert_allclose(c2w[3:], rot.inv().as_euler("ZYX", degrees=True), atol=1e-4)
+    assert labels.label_fields("euler", EulerConvention("YXZ")) == ["x", "y", "z", "Y", "X'", "Z''"]
+    assert labels.label_fields("posenet7") == ["x", "y", "z", "w", "p", "q", "r"]
+
+
+def test_scene_rotations_are_camera_to_world(seven, cam):
+    s = scenes.load_scene(str(seven))
+    rots, seqs = scenes.scene_rotations(s)
+    f = s.frames["train"][4]
+    np.testing.assert_allclose(rots["train"][4], np.loadtxt(f.source)[:3, :3], atol=1e-6)
+    assert list(seqs["train"]) == ["seq-01"] * 3 + ["seq-02"] * 2
+    c = scenes.load_scene(str(cam))
+    rots, seqs = scenes.scene_rotations(c)
+    f = c.frames["test"][1]
+    np.testing.assert_allclose(rots["test"][1], geometry.quat_to_matrix(f.quat).T, atol=1e-12)
+    assert list(seqs["test"]) == ["seq3", "seq3"]

@@ -243,3 +243,122 @@ def test_transform_matches_caffe_test_data_layer(golden_dir):
     poses = np.load(data / "posenet_style_poses.npy")
     np.testing.assert_array_equal(np.concatenate([b[2] for b in batches]),
                                   poses.astype(np.float32).astype(np.float64))
+
+
+# -- Euler conventions: the LMDB's manifest decides how angles become rotations -----------------
+
+def _built_lmdb(src: Path, out: Path, seq="ZYX", rotation=None, layout="euler") -> Path:
+    from posenet_euler.data import lmdb_writer, scenes
+    opts = lmdb_writer.BuildOptions(layout=layout, resize=(W, H), workers=1, progress=False,
+                                    euler_seq=seq, rotation=rotation, pose_plot=False)
+    lmdb_writer.build_scene(scenes.load_scene(str(src)), out, opts)
+    return out / "test_lmdb"
+
+
+def _true_rotations(src: Path) -> np.ndarray:
+    """R_world_cam of the test frames, in test_lmdb key order (sequence order), from the files."""
+    from posenet_euler.data import scenes
+    return scenes.scene_rotations(scenes.load_scene(str(src)))[0]["test"]
+
+
+R0 = geometry.euler_seq_to_matrix([123.0, -31.0, 57.0], "ZYX")     # the fixed prediction
+
+
+@pytest.mark.parametrize("kind", ["7scenes", "cambridge"])
+def test_errors_do_not_depend_on_the_euler_convention(tmp_path, kind):
+    """The same predicted rotation, expressed in each LMDB's convention, gives the same errors."""
+    from posenet_euler.conventions import for_dataset
+    from posenet_euler.data.fixtures import make_7scenes, make_cambridge
+    make = make_7scenes if kind == "7scenes" else make_cambridge
+    src = make(tmp_path / "src", train=((1, 2),), test=((2, 4), (3, 3)), size=(16, 12), seed=3)
+    R_true = _true_rotations(src)
+    want = geometry.orientation_error_deg(geometry.matrix_to_quat(R0),
+                                          geometry.matrix_to_quat(R_true, tol=None))
+    assert want.min() > 20.0                     # far from every frame: acos well conditioned
+    errors = {}
+    for seq, rotation in (("ZYX", None), ("YXZ", None), ("xyz", "world-to-camera"),
+                          ("ZXZ", "camera-to-world")):
+        name = f"{seq}-{rotation}"
+        conv = for_dataset(kind, seq, rotation)
+        lmdb_path = _built_lmdb(src, tmp_path / name, seq, rotation)
+        model, weights = make_net(tmp_path / name, 3, [0, 0, 0], conv.label_from_matrix(R0))
+        res = evaluate.evaluate(model, weights, lmdb_path)
+        assert res.convention == conv and res.summary["euler_convention"] == conv.to_dict()
+        # The labels and predictions are float32 angles (as Caffe stores them): near 180 deg a
+        # float32 is 1e-5 deg coarse, so errors agree with the float64 truth to about that.
+        np.testing.assert_allclose(res.orientation_errors, want, atol=1e-4)
+        errors[name] = res.orientation_errors
+        # CSV angles are those of the convention, named by it.
+        summary = evaluate.write_results(res, tmp_path / name / "eval", plots=False)
+        cols = evaluate.read_per_frame(tmp_path / name / "eval" / "per_frame.csv")
+        names = conv.angle_names()
+        true_ang = np.stack([cols[f"true_{n}"] for n in names], 1)
+        pred_ang = np.stack([cols[f"pred_{n}"] for n in names], 1)
+        d = geometry.wrap_degrees(true_ang - conv.label_from_matrix(R_true))
+        assert np.abs(d).max() < 1e-3
+        assert np.abs(geometry.wrap_degrees(pred_ang - conv.label_from_matrix(R0))).max() < 1e-3
+        assert summary["euler_angles"] == list(names) and summary["dataset"] == kind
+    base = errors.pop("ZYX-None")
+    for name, e in errors.items():
+        np.testing.assert_allclose(e, base, atol=1e-4, err_msg=name)
+
+
+def test_euler_prediction_on_a_quaternion_lmdb_of_cambridge(tmp_path):
+    """Cambridge quaternions are world-to-camera: an Euler prediction (any convention) is
+    compared with the file's quaternion as the same kind of rotation."""
+    from posenet_euler.conventions import EulerConvention
+    from posenet_euler.data.fixtures import make_cambridge
+    src = make_cambridge(tmp_path / "src", train=((1, 2),), test=((2, 5),), size=(16, 12), seed=4)
+    R_true = _true_rotations(src)
+    want = geometry.orientation_error_deg(geometry.matrix_to_quat(R0),
+                                          geometry.matrix_to_quat(R_true, tol=None))
+    conv = EulerConvention("YXZ", "camera-to-world")
+    lmdb_path = _built_lmdb(src, tmp_path / "q", "YXZ", "camera-to-world", layout="quaternion")
+    model, weights = make_net(tmp_path, 3, [0, 0, 0], conv.label_from_matrix(R0))
+    res = evaluate.evaluate(model, weights, lmdb_path)
+    assert res.summary["label_layout"] == "quaternion" and res.summary["prediction"] == "euler"
+    np.testing.assert_allclose(res.orientation_errors, want, atol=1e-4)
+    # The quaternion columns stay the file's (world-to-camera) quaternions, as PoseNet uses them.
+    rows = [l.split() for l in (src / "dataset_test.txt").read_text().splitlines()[3:] if l]
+    q_file = geometry.normalize_quat(np.array([[float(v) for v in r[4:]] for r in rows]))
+    np.testing.assert_allclose(res.true_quat, q_file, atol=1e-6)
+
+
+def test_convention_mismatch_is_an_error(tmp_path, capsys):
+    from posenet_euler.data.fixtures import make_7scenes
+    src = make_7scenes(tmp_path / "src", train=((1, 2),), test=((2, 3),), size=(16, 12))
+    lmdb_path = _built_lmdb(src, tmp_path / "yxz", "YXZ")
+    model, weights = make_net(tmp_path, 3, [0, 0, 0], [10.0, 20.0, 30.0])
+    manifest = json.loads((tmp_path / "yxz" / "manifest.json").read_text())
+    assert manifest["euler_convention"] == {"euler_seq": "YXZ", "rotation": "camera-to-world",
+                                            "units": "degrees", "wrap": "(-180, 180]"}
+    for kw in ({"euler_seq": "ZYX"}, {"euler_seq": "YXZ", "rotation": "world-to-camera"},
+               {"rotation": "camera-to-world"}):           # --rotation alone means ZYX
+        with pytest.raises(ConfigError, match="mismatch") as exc:
+            evaluate.evaluate(model, weights, lmdb_path, **kw)
+        assert "manifest.json" in str(exc.value) and "YXZ" in str(exc.value)
+    res = evaluate.evaluate(model, weights, lmdb_path, euler_seq="YXZ")
+    assert res.convention.seq == "YXZ"
+    res = evaluate.evaluate(model, weights, lmdb_path, euler_seq="YXZ", rotation="camera-to-world")
+    assert res.convention.seq == "YXZ"
+    rc = main(["eval", "--model", str(model), "--weights", str(weights), "--lmdb", str(lmdb_path),
+               "--euler-seq", "XYZ", "--no-plots"])
+    assert rc == 2 and "Euler convention mismatch" in capsys.readouterr().err
+    rc = main(["eval", "--model", str(model), "--weights", str(weights), "--lmdb", str(lmdb_path),
+               "--euler-seq", "YXZ", "--no-plots"])
+    assert rc == 0
+    header = (weights.parent / "per_frame.csv").read_text().splitlines()[0].split(",")
+    assert header[17:23] == ["true_Y", "true_X'", "true_Z''", "pred_Y", "pred_X'", "pred_Z''"]
+
+
+def test_legacy_text_manifest_is_read_as_the_default(tmp_path):
+    lmdb_path = make_scene(tmp_path / "scene", EULER_LABELS, "euler")   # the old free-text form
+    model, weights = make_net(tmp_path, 3, EULER_PRED[:3], EULER_PRED[3:])
+    res = evaluate.evaluate(model, weights, lmdb_path, euler_seq="ZYX")
+    np.testing.assert_allclose(res.orientation_errors, [2.0, 0.0, 9.0, 6.0, 10.0], atol=1e-9)
+    with pytest.raises(ConfigError, match="mismatch"):
+        evaluate.evaluate(model, weights, lmdb_path, euler_seq="ZXY")
+    # No manifest at all: the request is taken as given.
+    bare = make_scene(tmp_path / "bare", EULER_LABELS, None, frames=False)
+    res = evaluate.evaluate(model, weights, bare, euler_seq="XYZ")
+    assert res.convention.seq == "XYZ" and res.summary["euler_angles"] == ["X", "Y'", "Z''"]

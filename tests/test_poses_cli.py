@@ -6,9 +6,10 @@ import pytest
 
 from posenet_euler import geometry
 from posenet_euler.cli import main
-from posenet_euler.commands.poses import load_scene_poses, scene_rotations
+from posenet_euler.commands.poses import load_scene_poses
 from posenet_euler.conventions import DEFAULT, EulerConvention
 from posenet_euler.data import labels
+from posenet_euler.data.scenes import scene_rotations
 
 R_LOOK = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 

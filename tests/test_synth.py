@@ -253,8 +253,71 @@ def test_cli_synth_renders_and_prints_summary(tmp_path, capsys):
     assert args.func(args) == 0
     line = capsys.readouterr().out.strip()
     assert re.fullmatch(rf"Rendered 7 frames \(4 train / 2 test sequences, 1 unlisted\) to "
-                        rf"{re.escape(str(out))} in \d+\.\ds", line), line
+                        rf"{re.escape(str(out))} in \d+\.\ds \(world z-up\)", line), line
     assert (out / "seq-07" / "frame-000000.color.png").is_file()
     args = parser.parse_args(["synth", "--out", str(out), "--frames", "1", "--workers", "1"])
     with pytest.raises(ConfigError, match="exists"):
         args.func(args)
+    args = parser.parse_args(["synth", "--out", str(tmp_path / "yd"), "--frames", "1",
+                              "--width", "16", "--height", "12", "--workers", "1",
+                              "--train-sequences", "1", "--test-sequences", "0",
+                              "--world", "y-down"])
+    assert args.func(args) == 0
+    assert capsys.readouterr().out.strip().endswith("(world y-down)")
+    assert json.loads((tmp_path / "yd" / "scene.json").read_text())["world"] == "y-down"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["synth", "--world", "x-up"])
+
+
+def _spin_scene(out, world):
+    """Only a spin sequence, listed as the test split, with a few training frames."""
+    return _render(out, world=world, train_sequences=1, test_sequences=0, include_spin=True,
+                   spin_split="test", frames_per_sequence={"train": 1, "test": 1, "spin": 48},
+                   width=16, height=12)
+
+
+def test_y_down_world_is_w_times_the_pose_and_renders_the_same(tmp_path):
+    _spin_scene(tmp_path / "z", "z-up")
+    _spin_scene(tmp_path / "y", "y-down")
+    fz, fy = _files(tmp_path / "z"), _files(tmp_path / "y")
+    assert fz.keys() == fy.keys()
+    assert all(fz[k] == fy[k] for k in fz if k.endswith(".png"))        # the same images
+    W = synth.world_rotation("y-down")
+    np.testing.assert_array_equal(W @ W.T, np.eye(3))
+    assert np.linalg.det(W) == pytest.approx(1.0)
+    np.testing.assert_array_equal(W @ [0.0, 0.0, 1.0], [0.0, -1.0, 0.0])   # room up is -y
+    for k in fz:
+        if k.endswith(".pose.txt"):
+            Tz, Ty = np.loadtxt(tmp_path / "z" / k), np.loadtxt(tmp_path / "y" / k)
+            np.testing.assert_allclose(Ty[:3], W @ Tz[:3], atol=1e-12)
+            np.testing.assert_array_equal(synth.from_world(Ty, "y-down"), Tz)
+    # A camera at heading, pitch and roll 0 has the y-down world frame's axes: R = I.
+    T0 = synth.pose_matrix(np.zeros(3), 0.0, 0.0, 0.0)
+    np.testing.assert_allclose(synth.to_world(T0, "y-down")[:3, :3], np.eye(3), atol=1e-12)
+    mz = json.loads((tmp_path / "z" / "scene.json").read_text())
+    my = json.loads((tmp_path / "y" / "scene.json").read_text())
+    assert mz["world"] == "z-up" and mz["world_rotation"] == np.eye(3).tolist()
+    assert my["world"] == "y-down" and my["world_rotation"] == W.tolist()
+    assert "y-down" in my["world_frame"]
+    with pytest.raises(ConfigError, match="world"):
+        _render(tmp_path / "bad", world="x-up")
+    assert not (tmp_path / "bad").exists()
+
+
+def test_y_down_world_puts_the_heading_into_pitch(tmp_path):
+    """Under the paper's Z-Y'-X'' labels a full heading turn wraps the yaw in the z-up world and
+    passes through gimbal lock (pitch +-90) in the 7-Scenes-like y-down world."""
+    from posenet_euler.conventions import DEFAULT
+    from posenet_euler.data import scenes
+    from posenet_euler.pose_report import pose_report
+    reports = {}
+    for world in ("z-up", "y-down"):
+        scene = scenes.load_scene(str(_spin_scene(tmp_path / world, world)["out_dir"]))
+        rots, seqs = scenes.scene_rotations(scene)
+        reports[world] = pose_report(rots["test"], DEFAULT, sequences=seqs["test"])
+    z, y = reports["z-up"], reports["y-down"]
+    assert z["gimbal_share"] == 0.0 and y["gimbal_share"] > 0.0
+    assert z["angles"]["yaw"]["circular_span"] > 330 and z["angles"]["yaw"]["wrap_jumps"] == 1
+    assert z["angles"]["pitch"]["range"] < 2 * synth.PITCH_HALF + 1
+    assert y["angles"]["pitch"]["range"] > 150                    # the heading, folded in +-90
+    assert y["angles"]["pitch"]["circular_span"] > 150

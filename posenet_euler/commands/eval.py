@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..conventions import ROTATIONS, SEQUENCES
 from ..errors import ConfigError
 
 
@@ -23,6 +24,12 @@ def register(sub):
     p.add_argument("--label", choices=("euler", "quaternion", "posenet7"), default=None,
                    help="label layout (default: the manifest's; inferred from the label size "
                         "without one)")
+    p.add_argument("--euler-seq", default=None, choices=SEQUENCES, metavar="SEQ",
+                   help="Euler axis sequence of the net's angles (scipy's naming); must be the "
+                        "one the LMDB's manifest records (default: the manifest's)")
+    p.add_argument("--rotation", default=None, choices=ROTATIONS,
+                   help="rotation the net's Euler angles decompose; must be the manifest's "
+                        "(default: the manifest's; with --euler-seq alone, the dataset's own)")
     p.add_argument("--mean", default=None,
                    help="mean image .binaryproto (default: the one beside the LMDB)")
     p.add_argument("--no-mean", action="store_true", help="subtract no mean image")
@@ -54,7 +61,8 @@ def run(args) -> int:
     device = select_device(args.gpu)
     res = evaluate.evaluate(args.model, args.weights, lmdb, label=args.label, mean=args.mean,
                             no_mean=args.no_mean, batch=args.batch, device=device,
-                            xyz_blob=args.xyz_blob, rot_blob=args.rot_blob)
+                            xyz_blob=args.xyz_blob, rot_blob=args.rot_blob,
+                            euler_seq=args.euler_seq, rotation=args.rotation)
     out = Path(args.out) if args.out else Path(args.weights.split(",")[0]).resolve().parent
     evaluate.write_results(res, out, plots=not args.no_plots)
     for line in evaluate.summary_lines(res.summary):

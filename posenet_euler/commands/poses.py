@@ -10,8 +10,6 @@ import json
 import os
 from pathlib import Path
 
-import numpy as np
-
 from ..conventions import ROTATIONS, SEQUENCES, for_dataset
 from ..data.scenes import scene_rotations
 from ..errors import DataError

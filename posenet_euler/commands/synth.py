@@ -11,7 +11,7 @@ def register(subparsers) -> argparse.ArgumentParser:
         "synth", help="render a synthetic textured room in the 7-Scenes layout",
         description="Render a synthetic textured room as a 7-Scenes scene folder (TrainSplit.txt, "
                     "TestSplit.txt, seq-NN/frame-NNNNNN.{color.png,pose.txt}, scene.json). "
-                    "World frame z-up; camera x right, y down, z forward.")
+                    "World frame z-up (or --world y-down); camera x right, y down, z forward.")
     p.add_argument("--out", default="data/7scenes/synthetic", help="scene folder to create")
     p.add_argument("--seed", type=int, default=0, help="trajectory seed (the room is fixed)")
     p.add_argument("--frames", type=int, default=None, metavar="N",
@@ -26,6 +26,10 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="add one sequence turning the heading through a full 360 deg")
     p.add_argument("--spin-split", choices=("none", "train", "test"), default="none",
                    help="split file that lists the spin sequence (default: none)")
+    p.add_argument("--world", choices=("z-up", "y-down"), default="z-up",
+                   help="world frame of the pose files: z-up (the room's, default) or y-down "
+                        "(7-Scenes-like: the frame of a camera at heading 0, y pointing down; "
+                        "the paper's ZYX labels then carry the heading in pitch)")
     p.set_defaults(func=run, _parser=p)
     return p
 
@@ -45,10 +49,10 @@ def run(args) -> int:
                      width=args.width, height=args.height, workers=args.workers,
                      include_spin=args.spin,
                      spin_split=None if args.spin_split == "none" else args.spin_split,
-                     overwrite=args.overwrite, progress=progress)
+                     overwrite=args.overwrite, progress=progress, world=args.world)
     n_train, n_test = s["train_sequences"], s["test_sequences"]
     extra = len(s["sequences"]) - n_train - n_test
     unlisted = f", {extra} unlisted" if extra else ""
     print(f"Rendered {s['frames']} frames ({n_train} train / {n_test} test sequences{unlisted}) "
-          f"to {s['out_dir']} in {s['seconds']:.1f}s")
+          f"to {s['out_dir']} in {s['seconds']:.1f}s (world {s['world']})")
     return 0

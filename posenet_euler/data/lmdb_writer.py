@@ -33,6 +33,7 @@ from .. import log
 from ..caffe import caffe_pb2
 from ..conventions import EulerConvention, for_dataset
 from ..errors import ConfigError, DataError
+from ..pose_report import format_report, plot_histograms, pose_report
 from . import labels as _labels
 from .atomic import clean_stale, commit, looks_like_output
 from .progress import Progress
@@ -324,18 +325,15 @@ def write_mean(path, mean: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
-def pose_reports(scene: Scene, conv: EulerConvention, title: str | None = None
-                 ) -> tuple[dict, dict]:
+def pose_reports(scene: Scene, conv: EulerConvention) -> tuple[dict, dict]:
     """({split: pose report}, {split: (N, 3) label angles}) of a scene's frames in file order
     (trajectory order, whatever order an LMDB stores them in); each report line is logged."""
-    from ..pose_report import format_report, pose_report
-
     rots, seqs = scene_rotations(scene)
     reports, angles = {}, {}
     for split, R in rots.items():
         angles[split] = conv.label_from_matrix(R)
         reports[split] = pose_report(R, conv, sequences=seqs[split])
-        for line in format_report(reports[split], title=f"{title or scene.name} {split}"):
+        for line in format_report(reports[split], title=f"{scene.name} {split}"):
             log.info(line)
     return reports, angles
 
@@ -417,7 +415,6 @@ def build_scene(scene: Scene, out, opts: BuildOptions | None = None, command: st
             "decode_cpu_ms_per_frame": round(1e3 * decode_cpu / n_all, 3) if n_all else None,
         }
         if opts.pose_plot and angles:
-            from ..pose_report import plot_histograms
             plot_histograms(angles, tmp / POSE_PLOT, conv,
                             title=f"{scene.name}: {conv.describe()}")
             manifest["pose_plot"] = POSE_PLOT

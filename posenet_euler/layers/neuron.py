@@ -37,16 +37,21 @@ class ReLULayer(_Neuron):
         return [bottom_shapes[0]]
 
     def _may_overwrite(self, x) -> bool:
-        # Only a top named like its bottom, only while autograd records (so a layer that read the
-        # blob before and kept it for its backward would be caught by autograd's version check,
-        # never silently wrong), and only when the bottom is a convolution's own fresh output: not
-        # a view, not a blob the caller fed, not one shared with a Split. Under torch.compile the
-        # out-of-place form is traced (inductor fuses it anyway).
+        # Only for a top named like its bottom (Caffe overwrites the bottom there too), only while
+        # autograd records, and only when the bottom is a convolution's own output that nothing
+        # else holds at the C++ level: no autograd node saved it for a backward and no view of it
+        # exists (``_use_count() == 1``; a pooling that read it first would raise it to 2). Blob
+        # names that alias the same tensor (Split tops, a one-bottom Concat) see the overwrite,
+        # as they share the data in Caffe. Under torch.compile the out-of-place form is traced
+        # (inductor fuses it anyway).
         if not (self.allow_inplace and self.in_place and self.negative_slope == 0.0):
             return False
         if not (torch.is_grad_enabled() and x.requires_grad) or torch.compiler.is_compiling():
             return False
-        return type(x.grad_fn).__name__ in _FRESH_OUTPUT_NODES
+        if type(x.grad_fn).__name__ not in _FRESH_OUTPUT_NODES:
+            return False
+        use_count = getattr(x, "_use_count", None)
+        return use_count is not None and use_count() == 1
 
     def forward(self, x):
         # torch.relu / leaky_relu keep NaN like Caffe's std::max, and their gradient at exactly 0

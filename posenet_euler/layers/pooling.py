@@ -154,7 +154,10 @@ class PoolingLayer(Layer):
                 dh = ave_divisor(h, k[0], s[0], p[0], out[0])
                 dw = ave_divisor(w, k[1], s[1], p[1], out[1])
                 plan["div"] = torch.tensor(np.outer(dh, dw), dtype=dtype, device=device)
-        self._plans[key] = plan
+        if not torch.compiler.is_compiling():
+            # While dynamo traces, planning is free (it happens once, at trace time) and storing
+            # the plan would make the compiled graph's guard on this dict fail on the next call.
+            self._plans[key] = plan
         return plan
 
     def forward(self, x):
