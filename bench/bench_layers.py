@@ -29,6 +29,9 @@ def run(batch: int = 8, iterations: int = 2, top: int = 10, size: int = 224) -> 
     g = torch.Generator().manual_seed(0)
     inputs = {"data": torch.randn(batch, 3, size, size, generator=g) * 60.0,
               "label": torch.randn(batch, 6, generator=g)}
+    # One discarded pass first: the per-layer backward replay has no warm-up of its own, so the
+    # first layer it times (a loss) would carry the one-time costs of the whole backward.
+    benchmark(net, 1, inputs, warmup=0)
     res = benchmark(net, iterations, inputs)
     layers = [dict(l, total_ms=l["forward_ms"] + l["backward_ms"]) for l in res["layers"]]
     by_type: dict[str, dict] = {}

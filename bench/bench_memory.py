@@ -64,10 +64,14 @@ def lmdb_build_peak(frames: int, root: Path, workers: int = 2, timeout: float = 
             "lmdb_writer.build_scene(scene, out, lmdb_writer.BuildOptions("
             "workers=workers, progress=False, resize=None))")
     res = _child(_BUILD.format(src=str(src), out=str(out), workers=workers, body=body), timeout)
+    # The scene's frame list alone (paths + poses): what a build holds per frame by design.
+    listed = _child(_BUILD.format(src=str(src), out="", workers=0,
+                                  body="scene = scenes.load_scene(src)"), timeout)
     size = sum(f.stat().st_size for f in (out / "train_lmdb").glob("*"))
     return {"frames": frames + 4, "frame_size": f"{FRAME_SIZE[0]}x{FRAME_SIZE[1]}",
             "workers": workers, "writer_peak_rss_mib": _mib(res["self_kib"]),
             "worker_peak_rss_mib": _mib(res["children_kib"]),
+            "scene_list_only_peak_rss_mib": _mib(listed["self_kib"]),
             "build_seconds": round(res["seconds"], 2),
             "generate_seconds": round(gen_s, 2), "train_lmdb_mib": round(size / 2 ** 20, 1)}
 
@@ -117,6 +121,8 @@ def run(frames=(1000, 4000), train: bool = True, batch: int = 8, timeout: float 
             res["lmdb_build"]["writer_growth_mib"] = round(growth, 1)
             res["lmdb_build"]["worker_growth_mib"] = round(
                 b["worker_peak_rss_mib"] - a["worker_peak_rss_mib"], 1)
+            res["lmdb_build"]["scene_list_growth_mib"] = round(
+                b["scene_list_only_peak_rss_mib"] - a["scene_list_only_peak_rss_mib"], 1)
             # "Does not grow": the extra frames' pixels would add this much if they were kept.
             kept = (b["frames"] - a["frames"]) * 3 * FRAME_SIZE[0] * FRAME_SIZE[1] / 2 ** 20
             res["lmdb_build"]["pixels_of_extra_frames_mib"] = round(kept, 1)

@@ -198,8 +198,10 @@ def check_equal(batch: int, size: int = 224, device="cpu", tol: float = EQUAL_TO
 
 
 def output_difference(fp: FastPath, batch: int, size: int = 224, device="cpu") -> dict:
-    """Max relative difference of the six losses and of the parameter gradients between ``fp`` and
-    plain fp32, on a TEST-phase net (no dropout) with the same weights and inputs."""
+    """How far ``fp`` is from plain fp32 on a TEST-phase net (no dropout) with the same weights
+    and inputs: max relative difference of the six losses; for the parameter gradients the
+    relative L2 distance ||g - g32|| / ||g32|| over all of them together and for the worst single
+    parameter blob (a blob whose diff is a near-cancelling sum shows float32 noise here too)."""
     ref = Net(netdefs.input_net(batch, size), phase="TEST", seed=3).to(device)
     other = Net(netdefs.input_net(batch, size), phase="TEST", seed=3).to(device)
     inputs = make_inputs(batch, size, seed=2, device=device)
@@ -211,12 +213,15 @@ def output_difference(fp: FastPath, batch: int, size: int = 224, device="cpu") -
     other.loss.float().backward()
     loss_rel = max(abs(float(outs[k]) - float(outs2[k])) / max(abs(float(outs[k])), 1e-12)
                    for k in outs)
-    grad_rel = 0.0
+    worst, num, den = 0.0, 0.0, 0.0
     for p, q in zip(ref.learnable_params(), other.learnable_params()):
-        scale = float(p.grad.abs().max()) or 1.0
-        grad_rel = max(grad_rel, float((p.grad - q.grad.float()).abs().max()) / scale)
+        d = float((p.grad.double() - q.grad.double()).norm())
+        n = float(p.grad.double().norm())
+        num, den = num + d * d, den + n * n
+        worst = max(worst, d / n if n else 0.0)
     return {"losses_max_rel_diff": float(f"{loss_rel:.3g}"),
-            "grads_max_rel_diff": float(f"{grad_rel:.3g}")}
+            "grads_rel_l2": float(f"{(num / den) ** 0.5 if den else 0.0:.3g}"),
+            "grads_rel_l2_worst_blob": float(f"{worst:.3g}")}
 
 
 # -- the benchmark ---------------------------------------------------------------------------------

@@ -88,8 +88,21 @@ def _children_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def part(cmd: list[str], timeout: float) -> dict:
-    """Run a bench script that prints one JSON object last; wrap it with timing and load."""
+def _last_json(text: str) -> dict:
+    """The last JSON object a script printed (one line, or indented over several)."""
+    lines = text.strip().splitlines()
+    for i in range(len(lines) - 1, -1, -1):
+        if lines[i].startswith("{"):
+            try:
+                return json.loads("\n".join(lines[i:]))
+            except json.JSONDecodeError:
+                continue
+    raise ValueError("no JSON object in the output")
+
+
+def part(cmd: list[str], timeout: float, json_file: Path | None = None) -> dict:
+    """Run a bench script that prints one JSON object last (or writes ``json_file``); wrap it
+    with timing and load."""
     load0, cpu0, t0 = os.getloadavg()[0], _children_cpu(), time.perf_counter()
     env = dict(os.environ, PYTHONPATH=f"{REPO}{os.pathsep}{HERE}", PYTHONUNBUFFERED="1")
     meta: dict = {}
@@ -100,10 +113,15 @@ def part(cmd: list[str], timeout: float) -> dict:
             meta = {"status": "failed", "returncode": out.returncode,
                     "stderr_tail": out.stderr[-1500:]}
         else:
-            lines = [l for l in out.stdout.strip().splitlines() if l.startswith("{")]
-            meta = {"status": "ok", **json.loads(lines[-1])}
+            if json_file is not None and json_file.is_file():
+                figures = json.loads(json_file.read_text())
+            else:
+                figures = _last_json(out.stdout)
+            meta = {"status": "ok", **figures}
     except subprocess.TimeoutExpired:
         meta = {"status": f"timed out after {timeout:.0f} s (budget)"}
+    except ValueError as exc:
+        meta = {"status": f"failed: {exc}", "stdout_tail": out.stdout[-1500:]}
     wall = time.perf_counter() - t0
     cpu = _children_cpu() - cpu0
     meta["_run"] = {"wall_s": round(wall, 1), "cpu_share": round(cpu / wall / (os.cpu_count() or 1), 2),
@@ -235,13 +253,13 @@ def main(argv=None) -> int:
     write(res, out)
     bt = str(HERE / "bench_train.py")
 
-    def step(key, cmd, cap, reserve):
+    def step(key, cmd, cap, reserve, json_file=None):
         t = min(cap, left(reserve))
         if t < 20:
             res[key] = {"status": "skipped: time budget"}
         else:
             print(f"[bench] {key} (up to {t:.0f} s) ...", flush=True)
-            res[key] = part(cmd, t)
+            res[key] = part(cmd, t, json_file)
             print(f"[bench] {key}: {res[key].get('status')} in {res[key]['_run']['wall_s']} s "
                   f"(CPU share {res[key]['_run']['cpu_share']})", flush=True)
         write(res, out)
@@ -260,17 +278,18 @@ def main(argv=None) -> int:
         res["data"] = {"status": "not available (bench/bench_data.py missing)"}
     else:
         with tempfile.TemporaryDirectory() as tmp:
-            args = [str(data_script), "--json", str(Path(tmp) / "data.json")]
+            jf = Path(tmp) / "data.json"
+            args = [str(data_script), "--json", str(jf)]
             if a.quick:
                 args += ["--images", "64", "--iters", "5"]
-            step("data", args, 150, 100)
+            step("data", args, 150, 100, jf)
     step("fastpaths", [bt, "--variants", "channels_last,bf16,channels_last_bf16", "--batch",
                        str(a.batch), "--iters", str(max(2, iters - 2)), "--warmup", "1"], 200, 0)
     if a.skip_compile:
         res["compile"] = {"status": "skipped (--skip-compile)"}
     else:
-        step("compile", [bt, "--variants", "compile", "--batch", str(a.batch), "--iters", "2",
-                         "--warmup", "1"], 600, 0)
+        step("compile", [bt, "--variants", "compile", "--batch", str(a.batch), "--iters",
+                         str(max(2, iters - 1)), "--warmup", "2"], 600, 0)
     res["summary"] = summary(res)
     res["total_s"] = round(time.perf_counter() - start, 1)
     write(res, out)

@@ -20,6 +20,8 @@ _HEAD = re.compile(r"^loss([123])(?:/loss\1)?_(\w+)$")
 POSITION_KINDS = ("xyz",)
 ORIENTATION_KINDS = ("rot", "euler", "wpqr", "q", "quat")
 AUX_HEADS = (1, 2)
+# EulerLoss: our wrapped-residual extension (posenet_euler/layers/extensions.py), not Caffe's.
+POSE_LOSS_TYPES = ("EuclideanLoss", "EulerLoss")
 
 
 def _layers(net_param) -> list:
@@ -39,10 +41,11 @@ def _type(lp) -> str:
 
 
 def pose_loss_layers(net_param) -> list[tuple[object, int, str]]:
-    """``(layer, head, "position" | "orientation")`` for every EuclideanLoss of a pose head."""
+    """``(layer, head, "position" | "orientation")`` for every pose loss layer (EuclideanLoss, or
+    our EulerLoss extension)."""
     out = []
     for lp in _layers(net_param):
-        if _type(lp) != "EuclideanLoss":
+        if _type(lp) not in POSE_LOSS_TYPES:
             continue
         m = _HEAD.match(lp.name)
         kind = m.group(2).lower() if m else None
@@ -51,7 +54,7 @@ def pose_loss_layers(net_param) -> list[tuple[object, int, str]]:
         elif kind in ORIENTATION_KINDS:
             out.append((lp, int(m.group(1)), "orientation"))
         else:
-            raise NetError(f"net '{net_param.name}': EuclideanLoss layer '{lp.name}' is not a pose "
+            raise NetError(f"net '{net_param.name}': {_type(lp)} layer '{lp.name}' is not a pose "
                            "loss that set_loss_weights knows (expected loss<1|2|3>_<xyz|rot|euler|"
                            "wpqr> or loss<k>/loss<k>_<...>)")
     return out
@@ -66,7 +69,7 @@ def set_loss_weights(net_param, position: float = 1.0, orientation: float = 1.0,
     """
     found = pose_loss_layers(net_param)
     if not found:
-        raise NetError(f"net '{net_param.name}': no pose EuclideanLoss layers (loss1_xyz, ...) found")
+        raise NetError(f"net '{net_param.name}': no pose loss layers (loss1_xyz, ...) found")
     for lp, head, kind in found:
         scale = float(aux) if head in AUX_HEADS else 1.0
         term = float(position) if kind == "position" else float(orientation)
@@ -136,7 +139,7 @@ def _infer_label_dim(layers) -> int:
             outputs[lp.top[0]] = lp.inner_product_param.num_output
     dims = {}
     for lp in layers:
-        if lp.type == "EuclideanLoss" and (m := _HEAD.match(lp.name)):
+        if lp.type in POSE_LOSS_TYPES and (m := _HEAD.match(lp.name)):
             dims.setdefault(int(m.group(1)), 0)
             dims[int(m.group(1))] += outputs.get(lp.bottom[0], 0)
     if not dims or len(set(dims.values())) != 1 or 0 in dims.values():

@@ -242,12 +242,21 @@ def test_set_loss_weights_v2_and_v1():
     assert loss_weights(read_net_param(ORIGINAL))["loss3/loss3_wpqr"] == 500  # as released
 
 
+def test_set_loss_weights_sees_the_euler_loss_extension():
+    net = read_net_param(EULER_TV)
+    for lp in net.layer:
+        if lp.type == "EuclideanLoss" and lp.name.endswith("_rot"):
+            lp.type = "EulerLoss"
+    w = loss_weights(set_loss_weights(net, orientation=2.0))
+    assert w["loss1_rot"] == pytest.approx(0.6) and w["loss3_rot"] == pytest.approx(2.0)
+
+
 def test_set_loss_weights_refuses_unknown_losses():
     net = read_net_param(EULER_TV)
     net.layer.add(name="my_loss", type="EuclideanLoss", bottom=["cls3_fc_xyz", "label_xyz"], top=["my_loss"])
     with pytest.raises(NetError, match="my_loss"):
         set_loss_weights(net)
-    with pytest.raises(NetError, match="no pose EuclideanLoss"):
+    with pytest.raises(NetError, match="no pose loss"):
         set_loss_weights(read_net_param(MODELS / "posenet_euler" / "deploy.prototxt"))
 
 

@@ -8,10 +8,12 @@ average is exactly Caffe's.
 
 ACROSS_CHANNELS runs as one autograd Function with Caffe's own backward
 (CrossChannelBackward: dx = dy * scale^-beta - 2 alpha beta / n * x * window_sum(dy * y / scale)):
-autograd through the elementwise formula costs about four times as many passes over the blob and
-a second ``pow``.  The channel-window sum is a 1x1 convolution with a 0/1 band matrix for narrow
-blobs (one GEMM) and shifted in-place adds for wide ones; both sum the same n terms exactly once.
-It is computed in float32 (float64 for float64 blobs) even under autocast (sums of squares in bf16/fp16 lose the scale).
+autograd through the elementwise formula (avg_pool3d of x^2, pow, mul) took twice as long and a
+second ``pow``.  The channel-window sum is a 1x1 convolution with a 0/1 band matrix (times
+alpha / n, as Caffe pre-scales the squares) for up to 256 channels -- one GEMM -- and shifted
+in-place adds for wider blobs; both add the same n terms.  Unlike the old avg_pool3d form it also
+accepts fewer channels than local_size, as Caffe does.  The arithmetic is float32 (float64 for
+float64 blobs) even under autocast: sums of squares in bf16/fp16 lose the scale.
 """
 from __future__ import annotations
 

@@ -57,6 +57,10 @@ class Solver(RanksMixin):
         if param.iter_size < 1:
             raise SolverError(f"iter_size should be >= 1, got {param.iter_size}")
         self.check_param()
+        # Weights and Adam/AdaGrad histories drift into subnormal floats late in training, which
+        # x86 CPUs compute 30x slower (measured: 1.57 s vs 0.052 s per iteration of the small net
+        # at iteration 1560). Values below 1.2e-38 change no result this project measures.
+        torch.set_flush_denormal(True)
         self.prefix = _nets.snapshot_prefix(param, source)
         if param.snapshot > 0 and self.is_root:
             _nets.check_prefix_writable(self.prefix, source)
