@@ -40,14 +40,33 @@ def _child(code: str, timeout: float) -> dict:
 
 
 _BUILD = r"""
-import json, resource, sys, time
+import json, resource, sys, threading, time
 from pathlib import Path
 from posenet_euler.data import lmdb_writer, scenes
 src, out, workers = {src!r}, {out!r}, {workers}
+peak = {{"RssAnon": 0, "RssFile": 0}}
+done = threading.Event()
+
+def sample():
+    # Which part of the resident set is the process's own memory (anonymous) and which is pages of
+    # mapped files (the LMDB map: page cache the kernel reclaims at will).
+    while not done.is_set():
+        try:
+            for line in open("/proc/self/status"):
+                k = line.split(":")[0]
+                if k in peak:
+                    peak[k] = max(peak[k], int(line.split()[1]))
+        except OSError:
+            return
+        done.wait(0.02)
+
+threading.Thread(target=sample, daemon=True).start()
 t0 = time.perf_counter()
 {body}
+done.set()
 print(json.dumps({{"self_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                   "children_kib": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss,
+                  "anon_kib": peak["RssAnon"], "file_kib": peak["RssFile"],
                   "seconds": time.perf_counter() - t0}}))
 """
 
@@ -71,6 +90,8 @@ def lmdb_build_peak(frames: int, root: Path, workers: int = 2, timeout: float = 
     return {"frames": frames + 4, "frame_size": f"{FRAME_SIZE[0]}x{FRAME_SIZE[1]}",
             "workers": workers, "writer_peak_rss_mib": _mib(res["self_kib"]),
             "worker_peak_rss_mib": _mib(res["children_kib"]),
+            "writer_peak_anon_mib": _mib(res["anon_kib"]),
+            "writer_peak_file_mapped_mib": _mib(res["file_kib"]),
             "scene_list_only_peak_rss_mib": _mib(listed["self_kib"]),
             "build_seconds": round(res["seconds"], 2),
             "generate_seconds": round(gen_s, 2), "train_lmdb_mib": round(size / 2 ** 20, 1)}
@@ -119,14 +140,19 @@ def run(frames=(1000, 4000), train: bool = True, batch: int = 8, timeout: float 
             a, b = runs[0], runs[-1]
             growth = b["writer_peak_rss_mib"] - a["writer_peak_rss_mib"]
             res["lmdb_build"]["writer_growth_mib"] = round(growth, 1)
+            res["lmdb_build"]["writer_anon_growth_mib"] = round(
+                b["writer_peak_anon_mib"] - a["writer_peak_anon_mib"], 1)
             res["lmdb_build"]["worker_growth_mib"] = round(
                 b["worker_peak_rss_mib"] - a["worker_peak_rss_mib"], 1)
             res["lmdb_build"]["scene_list_growth_mib"] = round(
                 b["scene_list_only_peak_rss_mib"] - a["scene_list_only_peak_rss_mib"], 1)
             # "Does not grow": the extra frames' pixels would add this much if they were kept.
+            # The writer's own (anonymous) memory is what must stay flat; the file-mapped part
+            # is LMDB pages in the page cache, shared and reclaimable, growing with the database.
             kept = (b["frames"] - a["frames"]) * 3 * FRAME_SIZE[0] * FRAME_SIZE[1] / 2 ** 20
             res["lmdb_build"]["pixels_of_extra_frames_mib"] = round(kept, 1)
-            res["lmdb_build"]["flat"] = bool(abs(growth) < max(16.0, 0.1 * kept))
+            anon = res["lmdb_build"]["writer_anon_growth_mib"]
+            res["lmdb_build"]["flat"] = bool(abs(anon) < max(8.0, 0.1 * kept))
     if train:
         res["training"] = {"ours": training_peak(batch, timeout=timeout),
                            "handwritten": training_peak(batch, handwritten=True, timeout=timeout)}

@@ -110,9 +110,11 @@ class OursFast:
 class Handwritten:
     label = "hand-written nn.Module + torch.optim.SGD"
 
-    def __init__(self, net, inputs, fp: FastPath | None = None):
+    def __init__(self, net, inputs, fp: FastPath | None = None, lrn: str = "torch"):
         dev = net.device()
-        self.model = PoseNetEulerGoogLeNet().to(dev)
+        self.model = PoseNetEulerGoogLeNet(lrn).to(dev)
+        if lrn != "torch":
+            self.label = "hand-written, the project's LRN kernel"
         self.model.copy_from_net(net)
         self.model.train()
         self.fp = fp or FastPath()
@@ -232,11 +234,17 @@ def run_baseline(batch=8, size=224, warmup=2, iters=5, device="cpu", deadline=No
     eq = check_equal(2, size, device)
     solver = make_solver(batch, size, device)
     inputs = make_inputs(batch, size, device=device)
-    runners = {"ours": OursSolver(solver, inputs), "handwritten": Handwritten(solver.net, inputs)}
+    runners = {"ours": OursSolver(solver, inputs), "handwritten": Handwritten(solver.net, inputs),
+               "handwritten_project_lrn": Handwritten(solver.net, inputs, lrn="project")}
     times = round_robin(runners, warmup, iters, device, deadline)
     res = {k: dict(summarize(v, batch), label=runners[k].label) for k, v in times.items()}
     res["ratio_ours_vs_handwritten"] = round(res["handwritten"]["median_s"]
                                              / res["ours"]["median_s"], 3)
+    res["ratio_ours_vs_handwritten_of_min"] = round(res["handwritten"]["min_s"]
+                                                    / res["ours"]["min_s"], 3)
+    # Same kernels on both sides: what the prototxt-built graph itself costs (1.0 = nothing).
+    res["ratio_ours_vs_handwritten_same_kernels"] = round(
+        res["handwritten_project_lrn"]["median_s"] / res["ours"]["median_s"], 3)
     res["equality_check"] = eq
     return res
 
@@ -252,13 +260,16 @@ def run_fastpaths(variants: dict[str, FastPath], batch=8, size=224, warmup=2, it
         if with_handwritten:
             runners[f"handwritten_{name}"] = Handwritten(runners[name].net, inputs, fp)
     times = round_robin(runners, warmup, iters, device, deadline)
-    base = statistics.median(times["fp32"])
+    base, base_min = statistics.median(times["fp32"]), min(times["fp32"])
     out = {"fp32": dict(summarize(times["fp32"], batch), label=runners["fp32"].label)}
     for name in runners:
         if name == "fp32":
             continue
+        # The median is the headline; the ratio of the fastest iterations is the one a burst of
+        # load from other processes disturbs least.
         entry = dict(summarize(times[name], batch), label=runners[name].label,
-                     speedup_vs_fp32=round(base / statistics.median(times[name]), 3))
+                     speedup_vs_fp32=round(base / statistics.median(times[name]), 3),
+                     speedup_vs_fp32_of_min=round(base_min / min(times[name]), 3))
         if name in variants:
             entry["vs_fp32"] = output_difference(variants[name], min(batch, 4), size, device)
         out[name] = entry

@@ -82,11 +82,23 @@ def euclidean(a, b):
     return (d * d).sum() / (2.0 * a.shape[0])
 
 
+class ProjectLRN(nn.Module):
+    """The project's LRN kernel (posenet_euler.layers.normalization_lrn), for a like-for-like
+    comparison of graph overhead: with it both models run the same kernels."""
+
+    def forward(self, x):
+        from posenet_euler.layers.normalization_lrn import lrn_across_channels
+        return lrn_across_channels(x, 5, 1e-4, 0.75, 1.0)
+
+
 class PoseNetEulerGoogLeNet(nn.Module):
-    def __init__(self):
+    """``lrn="torch"``: nn.LocalResponseNorm (what one writes by hand); ``"project"``: ours."""
+
+    def __init__(self, lrn: str = "torch"):
         super().__init__()
         self.conv1 = ConvReLU(3, 64, 7, 2, 3)
-        self.norm = nn.LocalResponseNorm(5, alpha=1e-4, beta=0.75, k=1.0)
+        self.norm = (nn.LocalResponseNorm(5, alpha=1e-4, beta=0.75, k=1.0) if lrn == "torch"
+                     else ProjectLRN())
         self.conv2r = ConvReLU(64, 64, 1)
         self.conv2 = ConvReLU(64, 192, 3, pad=1)
         cin = 192

@@ -152,6 +152,7 @@ def summary(res: dict) -> dict:
         out["cpu_ours_images_per_s"] = ours
         out["cpu_handwritten_images_per_s"] = hand
         out["ours_vs_handwritten"] = base["ratio_ours_vs_handwritten"]
+        out["ours_vs_handwritten_same_kernels"] = base.get("ratio_ours_vs_handwritten_same_kernels")
         out["ours_vs_caffe_reference"] = round(ours / CAFFE_REFERENCE["images_per_s"], 3)
         out["goal_ours_vs_handwritten_met"] = base["ratio_ours_vs_handwritten"] >= GOALS[
             "ours_vs_handwritten"]
@@ -162,6 +163,7 @@ def summary(res: dict) -> dict:
             if name != "fp32" and isinstance(v, dict) and "speedup_vs_fp32" in v:
                 fast[name] = {"images_per_s": v["images_per_s"],
                               "speedup_vs_fp32": v["speedup_vs_fp32"],
+                              "speedup_vs_fp32_of_min": v.get("speedup_vs_fp32_of_min"),
                               "losses_max_rel_diff": _get(v, "vs_fp32", "losses_max_rel_diff")}
     if fast:
         out["fast_paths"] = fast
@@ -178,13 +180,16 @@ def table(res: dict) -> str:
         share = _get(res, "train", "_run", "cpu_share")
         rows.append(f"training iteration, batch {res['train']['batch']} 224x224 (fwd+bwd+SGD), CPU "
                     f"share got {share}:")
-        for k in ("ours", "handwritten"):
+        for k in ("ours", "handwritten", "handwritten_project_lrn"):
+            if k not in base:
+                continue
             rows.append(f"  {base[k]['label']:<44} {base[k]['images_per_s']:>7.2f} images/s "
                         f"(median {base[k]['median_s']:.2f} s/iter)")
         rows.append(f"  {'Caffe 1.0 CPU OpenBLAS (reference, fwd+bwd)':<44} "
                     f"{CAFFE_REFERENCE['images_per_s']:>7.2f} images/s")
         rows.append(f"  ours / hand-written = {base['ratio_ours_vs_handwritten']:.3f} (goal >= "
-                    f"{GOALS['ours_vs_handwritten']}); ours / Caffe = "
+                    f"{GOALS['ours_vs_handwritten']}; same kernels: "
+                    f"{base.get('ratio_ours_vs_handwritten_same_kernels')}); ours / Caffe = "
                     f"{base['ours']['images_per_s'] / CAFFE_REFERENCE['images_per_s']:.2f} "
                     f"(goal >= {GOALS['cpu_vs_caffe']})")
         eq = base["equality_check"]
@@ -197,7 +202,8 @@ def table(res: dict) -> str:
                 extra = ""
                 if "speedup_vs_fp32" in v:
                     d = _get(v, "vs_fp32", "losses_max_rel_diff")
-                    extra = f"  x{v['speedup_vs_fp32']:.2f} vs fp32" + (
+                    extra = (f"  x{v['speedup_vs_fp32']:.2f} vs fp32 (fastest iterations: "
+                             f"x{v.get('speedup_vs_fp32_of_min', 0):.2f})") + (
                         f", losses rel diff {d:.1e}" if d is not None else "")
                 rows.append(f"  {v['label']:<44} {v['images_per_s']:>7.2f} images/s{extra}")
         elif key in res:
@@ -213,9 +219,13 @@ def table(res: dict) -> str:
     if _get(mem, "lmdb_build", "runs"):
         for r in mem["lmdb_build"]["runs"]:
             rows.append(f"LMDB build {r['frames']:>5} frames: writer peak RSS "
-                        f"{r['writer_peak_rss_mib']} MiB, worker {r['worker_peak_rss_mib']} MiB")
-        rows.append(f"  growth {mem['lmdb_build'].get('writer_growth_mib')} MiB (flat: "
-                    f"{mem['lmdb_build'].get('flat')})")
+                        f"{r['writer_peak_rss_mib']} MiB (own {r.get('writer_peak_anon_mib')}, "
+                        f"LMDB pages mapped {r.get('writer_peak_file_mapped_mib')}), worker "
+                        f"{r['worker_peak_rss_mib']} MiB")
+        lb = mem["lmdb_build"]
+        rows.append(f"  growth: writer's own memory {lb.get('writer_anon_growth_mib')} MiB (frame "
+                    f"list {lb.get('scene_list_growth_mib')} MiB), RSS {lb.get('writer_growth_mib')}"
+                    f" MiB, workers {lb.get('worker_growth_mib')} MiB -> flat: {lb.get('flat')}")
     if _get(mem, "training"):
         t = mem["training"]
         rows.append(f"training peak RSS, batch {t['ours']['batch']}: ours {t['ours']['peak_rss_mib']}"

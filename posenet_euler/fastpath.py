@@ -137,8 +137,11 @@ class FastPath:
             if not ok:
                 raise ConfigError(f"--compile: torch.compile is not usable here: {why}")
             fn = torch.compile(net, mode=self.compile_mode)
-            notes.append("torch.compile of the net's forward (first iterations compile, slowly)")
-        log.info("Fast paths enabled (results differ from the float32 default by rounding only): "
+            notes.append("torch.compile of the net's forward (first iterations compile, slowly; "
+                         "Dropout masks come from torch's global RNG, not the layers' seeded "
+                         "streams, so TRAIN runs do not repeat eager runs mask for mask)")
+        log.info("Fast paths enabled (results differ from the float32 default by rounding, and "
+                 "where said by random stream): "
                  + "; ".join(notes))
         if self.channels_last:
             inner = fn

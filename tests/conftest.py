@@ -8,6 +8,13 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 
+# Each pytest-xdist worker is one process per core: torch's own thread pool inside each would
+# oversubscribe the cores, and OpenMP spin-waiting then slows tiny ops by 10-30x.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    import torch
+
+    torch.set_num_threads(1)
+
 
 @pytest.fixture(scope="session")
 def golden_dir() -> Path:

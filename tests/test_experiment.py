@@ -1,0 +1,115 @@
+"""The experiment driver: run / baseline / demo / sweep / predict on a tiny 7-Scenes-layout scene."""
+import json
+
+import numpy as np
+import pytest
+
+from posenet_euler import experiment
+from posenet_euler.baseline import mean_pose_baseline, mean_quaternion
+from posenet_euler.cli import main
+from posenet_euler.data.fixtures import make_7scenes
+from posenet_euler.metrics import summarize_errors
+
+
+@pytest.fixture()
+def tiny(tmp_path, monkeypatch):
+    data, runs = tmp_path / "data", tmp_path / "runs"
+    make_7scenes(data / "7scenes" / "synthetic", train=((1, 8), (2, 8)), test=((3, 5),),
+                 size=(96, 72))
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    return data, runs
+
+
+def _small(tiny, model="posenet_euler_small", *extra):
+    data, runs = tiny
+    argv = ["run", "synthetic", "--model", model, "--data", str(data), "--runs", str(runs),
+            "--iterations", "3", "--workers", "1", *extra]
+    assert main(argv) == 0
+    return runs / "synthetic" / (model + ("-" + extra[-1] if "--tag" in extra else ""))
+
+
+def test_run_trains_evaluates_and_records(tiny):
+    folder = _small(tiny)
+    info = json.loads((folder / "run.json").read_text())
+    assert info["model"] == "posenet_euler_small" and info["max_iter"] == 3
+    assert info["lmdb"].endswith("synthetic_85x64")
+    log_text = (folder / "train.log").read_text()
+    assert "Iteration 0, lr = 0.002" in log_text and "Optimization Done." in log_text
+    assert (folder / "snapshots" / "posenet_euler_small_iter_3.caffemodel").is_file()
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["frames"] == 5
+    # The resolved solver points into the run folder, the net at the scene's LMDB.
+    assert str(folder) in (folder / "solver.prototxt").read_text()
+    assert "synthetic_85x64/train_lmdb" in (folder / "train_val.prototxt").read_text()
+
+
+def test_quaternion_run_with_beta(tiny):
+    folder = _small(tiny, "posenet_quaternion_small", "--beta", "10", "--tag", "b10")
+    net = (folder / "train_val.prototxt").read_text()
+    assert "loss_weight: 10" in net and "loss_weight: 3" in net   # β and 0.3·β
+    assert json.loads((folder / "run.json").read_text())["orientation_weight"] == 10
+    assert json.loads((folder / "summary.json").read_text())["label_layout"] == "quaternion"
+
+
+def test_mean_pose_baseline_matches_direct_computation(tiny):
+    data, runs = tiny
+    spec = experiment.model_spec("posenet_euler_small")
+    db = experiment.ensure_lmdb("synthetic", spec, data, workers=1)
+    s = mean_pose_baseline(db, runs / "b")
+    from posenet_euler.baseline import poses_of, read_labels
+    manifest = json.loads((db / "manifest.json").read_text())
+    tp, tq = poses_of(read_labels(db / "train_lmdb"), "euler", manifest)
+    sp, sq = poses_of(read_labels(db / "test_lmdb"), "euler", manifest)
+    from posenet_euler import geometry
+    want = summarize_errors(np.linalg.norm(sp - tp.mean(0), axis=1),
+                            geometry.orientation_error_deg(np.broadcast_to(mean_quaternion(tq), sq.shape), sq))
+    for k in ("median_position_m", "mean_position_m", "median_orientation_deg", "mean_orientation_deg"):
+        assert s[k] == pytest.approx(want[k], rel=1e-9)
+    assert json.loads((runs / "b" / "summary.json").read_text())["frames"] == 5
+
+
+def test_mean_quaternion_ignores_sign_and_recovers_rotation():
+    from posenet_euler import geometry
+    q = geometry.euler_to_quat(np.array([30.0, 10.0, -5.0]))
+    jitter = geometry.euler_to_quat(np.array([[31, 10, -5], [29, 10, -5], [30, 11, -5], [30, 9, -5.0]]))
+    qs = np.vstack([jitter[:2], -jitter[2:]])
+    assert geometry.orientation_error_deg(mean_quaternion(qs), q) < 0.1
+
+
+def test_demo_prints_both_losses_and_the_baseline(tiny, capsys):
+    data, runs = tiny
+    assert main(["demo", "--data", str(data), "--runs", str(runs), "--iterations", "2",
+                 "--workers", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "Euler loss" in out and "PoseNet quaternion loss" in out and "mean training pose" in out
+    for model in ("posenet_euler_small", "posenet_quaternion_small", "mean_pose_baseline"):
+        assert (runs / "synthetic" / model / "summary.json").is_file()
+    assert (runs / "synthetic" / "demo.md").read_text().count("\n") == 5
+
+
+def test_sweep_writes_table_json_and_plot(tiny):
+    data, runs = tiny
+    assert main(["sweep", "synthetic", "--data", str(data), "--runs", str(runs), "--iterations", "1",
+                 "--betas", "1,10", "--w2", "1", "--workers", "1"]) == 0
+    res = json.loads((runs / "synthetic" / "sweep.json").read_text())
+    assert [(r["weight"], r["value"]) for r in res] == [("beta", 1.0), ("beta", 10.0), ("w2", 1.0)]
+    assert (runs / "synthetic" / "sweep.png").stat().st_size > 1000
+    assert "beta = 10" in (runs / "synthetic" / "sweep.md").read_text()
+
+
+def test_predict_prints_a_pose_per_image(tiny, capsys):
+    data, runs = tiny
+    folder = _small(tiny)
+    img = next((data / "7scenes" / "synthetic" / "seq-03").glob("*.color.png"))
+    capsys.readouterr()
+    assert main(["predict", str(img), "--model", str(folder / "deploy.prototxt"), "--weights",
+                 str(folder / "snapshots" / "posenet_euler_small_iter_3.caffemodel"),
+                 "--lmdb", str(data / "lmdb" / "synthetic_85x64")]) == 0
+    line = capsys.readouterr().out.strip()
+    assert line.startswith(str(img)) and "position" in line and "yaw" in line and "quaternion" in line
+
+
+def test_unknown_model_lists_the_known_ones(tiny):
+    from posenet_euler.errors import ConfigError
+    with pytest.raises(ConfigError, match="posenet_euler_small"):
+        experiment.model_spec("no_such_model")
