@@ -83,6 +83,23 @@ def machine() -> dict:
     }
 
 
+def calibrate(seconds: float = 1.0) -> dict:
+    """How fast the machine is right now: float32 GEMM GFLOP/s over all threads. On a quiet
+    2-core machine of this type it is the ceiling the convolutions work against; a low value
+    means other processes hold the cores and every figure of this run is pulled down alike."""
+    import torch
+
+    a = torch.randn(1024, 1024)
+    a @ a
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        a @ a
+        n += 1
+    dt = time.perf_counter() - t0
+    return {"gemm_gflops": round(2 * 1024 ** 3 * n / dt / 1e9, 1),
+            "loadavg_1min": round(os.getloadavg()[0], 2)}
+
+
 def _children_cpu() -> float:
     r = resource.getrusage(resource.RUSAGE_CHILDREN)
     return r.ru_utime + r.ru_stime
@@ -175,6 +192,11 @@ def table(res: dict) -> str:
     m = res["machine"]
     rows.append(f"machine: {m['cpu_model']}, {m['logical_cpus']} logical CPUs, torch {m['torch']} "
                 f"({m['torch_threads']} threads), {res['date']}")
+    c0, c1 = res.get("calibration_start", {}), res.get("calibration_end", {})
+    rows.append(f"GEMM GFLOP/s at start / end: {c0.get('gemm_gflops')} / {c1.get('gemm_gflops')} "
+                f"(load {c0.get('loadavg_1min')} / {c1.get('loadavg_1min')})")
+    if res.get("warning"):
+        rows.append(f"WARNING: {res['warning']}")
     base = _get(res, "train", "baseline")
     if base:
         share = _get(res, "train", "_run", "cpu_share")
@@ -257,7 +279,13 @@ def main(argv=None) -> int:
     out = Path(a.out)
     res = {"date": _dt.datetime.now().isoformat(timespec="seconds"), "machine": machine(),
            "caffe_reference": CAFFE_REFERENCE, "handwritten_reference": HANDWRITTEN_REFERENCE,
-           "goals": GOALS, "budget_s": a.budget}
+           "goals": GOALS, "budget_s": a.budget, "calibration_start": calibrate()}
+    if res["calibration_start"]["loadavg_1min"] > (os.cpu_count() or 1) + 0.5:
+        res["warning"] = ("the machine was busy when the run started (1-min load average "
+                          f"{res['calibration_start']['loadavg_1min']} on {os.cpu_count()} CPUs): "
+                          "throughput figures are lower bounds; ratios timed round-robin hold "
+                          "better")
+        print(f"[bench] warning: {res['warning']}", flush=True)
     from netdefs import source_net
     res["net"] = source_net()[1]
     write(res, out)
@@ -300,6 +328,7 @@ def main(argv=None) -> int:
     else:
         step("compile", [bt, "--variants", "compile", "--batch", str(a.batch), "--iters",
                          str(max(2, iters - 1)), "--warmup", "2"], 600, 0)
+    res["calibration_end"] = calibrate()
     res["summary"] = summary(res)
     res["total_s"] = round(time.perf_counter() - start, 1)
     write(res, out)
