@@ -71,31 +71,48 @@ def model_spec(name: str) -> ModelSpec:
     return spec
 
 
-def lmdb_dir(data_root, scene: str, spec: ModelSpec) -> Path:
-    """``data/lmdb/<scene>`` for the paper's 455×256 Euler labels; other sizes and layouts get a
-    suffix (``synthetic_80x60``, ``fire_quaternion``) so every model finds its own."""
+def lmdb_dir(data_root, scene: str, spec: ModelSpec, euler_seq: str = "ZYX") -> Path:
+    """``data/lmdb/<scene>`` for the paper's 455×256 Euler labels; other sizes, layouts and Euler
+    sequences get a suffix (``synthetic_85x64``, ``fire_quaternion``, ``fire_YXZ``) so every model
+    finds its own."""
     name = scene
     if spec.resize != DEFAULT_RESIZE:
         name += f"_{spec.resize}"
     if spec.layout != "euler":
         name += "_quaternion"
+    elif euler_seq != "ZYX":
+        name += f"_{euler_seq}"
     return Path(data_root) / "lmdb" / name
 
 
-def ensure_lmdb(scene: str, spec: ModelSpec, data_root="data", workers: int | None = None) -> Path:
+def ensure_lmdb(scene: str, spec: ModelSpec, data_root="data", workers: int | None = None,
+                euler_seq: str = "ZYX") -> Path:
     """Build the scene's LMDB for this model unless a complete one is there."""
     from .data.lmdb_writer import BuildOptions, build_scene
     from .data.scenes import load_scene
 
-    out = lmdb_dir(data_root, scene, spec)
+    out = lmdb_dir(data_root, scene, spec, euler_seq)
     if (out / "manifest.json").is_file():
         return out
     log.info(f"Building {out} from scene '{scene}' ({spec.resize}, {spec.layout} labels)")
     build_scene(load_scene(scene, data_root), out,
-                BuildOptions(layout=spec.layout, resize=spec.resize, workers=workers),
+                BuildOptions(layout=spec.layout, resize=spec.resize, workers=workers,
+                             euler_seq=euler_seq),
                 command=f"posenet-euler lmdb {scene} --resize {spec.resize} --layout {spec.layout} "
-                        f"--out {out}")
+                        f"--euler-seq {euler_seq} --out {out}")
     return out
+
+
+def use_euler_loss(net_param) -> int:
+    """Swap the orientation EuclideanLosses for our wrapped ``EulerLoss``; returns how many."""
+    from .models import pose_loss_layers
+
+    n = 0
+    for lp, _head, kind in pose_loss_layers(net_param):
+        if kind == "orientation":
+            lp.type = "EulerLoss"
+            n += 1
+    return n
 
 
 def git_commit() -> str | None:
@@ -127,13 +144,13 @@ class Run:
 def prepare(scene: str, model: str, *, runs="runs", data="data", tag: str | None = None,
             iterations: int | None = None, position_weight: float = 1.0,
             orientation_weight: float | None = None, seed: int | None = None,
-            workers: int | None = None) -> Run:
+            workers: int | None = None, euler_seq: str = "ZYX", euler_loss: bool = False) -> Run:
     """Write a run folder whose solver and net point at the scene's LMDB."""
     from .data.lmdb_reader import LmdbReader
     from .models import set_loss_weights, retarget_data
 
     spec = model_spec(model)
-    db = ensure_lmdb(scene, spec, data, workers)
+    db = ensure_lmdb(scene, spec, data, workers, euler_seq)
     scene = Path(scene).name if os.sep in str(scene) else scene
     folder = Path(runs) / scene / (model + (f"-{tag}" if tag else ""))
     (folder / "snapshots").mkdir(parents=True, exist_ok=True)
@@ -142,6 +159,8 @@ def prepare(scene: str, model: str, *, runs="runs", data="data", tag: str | None
     if orientation_weight is not None or position_weight != 1.0:
         set_loss_weights(net, position=position_weight,
                          orientation=1.0 if orientation_weight is None else orientation_weight)
+    if euler_loss and not use_euler_loss(net):
+        raise ConfigError(f"model '{model}': no orientation loss to make an EulerLoss")
     write_text_atomic(folder / "train_val.prototxt", text_format.MessageToString(net))
     write_text_atomic(folder / "deploy.prototxt", spec.deploy.read_text())
     solver = read_solver_param(spec.solver)
@@ -165,7 +184,9 @@ def prepare(scene: str, model: str, *, runs="runs", data="data", tag: str | None
     info = {"scene": scene, "model": model, "lmdb": str(db), "label_layout": spec.layout,
             "resize": spec.resize, "max_iter": solver.max_iter, "base_lr": solver.base_lr,
             "solver_type": solver.type, "position_weight": position_weight,
-            "orientation_weight": orientation_weight, "git_commit": git_commit(),
+            "orientation_weight": orientation_weight, "euler_seq": euler_seq,
+            "orientation_loss": "EulerLoss" if euler_loss else "EuclideanLoss",
+            "git_commit": git_commit(),
             "command": " ".join(sys.argv), "created": _dt.datetime.now().isoformat(timespec="seconds")}
     write_text_atomic(folder / "run.json", json.dumps(info, indent=2) + "\n")
     return Run(scene, spec, folder, db, solver.max_iter)

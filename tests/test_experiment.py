@@ -92,7 +92,13 @@ def test_sweep_writes_table_json_and_plot(tiny):
     assert main(["sweep", "synthetic", "--data", str(data), "--runs", str(runs), "--iterations", "1",
                  "--betas", "1,10", "--w2", "1", "--workers", "1"]) == 0
     res = json.loads((runs / "synthetic" / "sweep.json").read_text())
-    assert [(r["weight"], r["value"]) for r in res] == [("beta", 1.0), ("beta", 10.0), ("w2", 1.0)]
+    assert [(r["weight"], r["value"]) for r in res] == [
+        ("beta", 1.0), ("beta", 10.0), ("w2", 1.0), ("Euler sequence YXZ", 1.0),
+        ("EulerLoss (wrapped)", 1.0)]
+    yxz = json.loads((runs / "synthetic" / "posenet_euler_small-seqYXZ" / "summary.json").read_text())
+    assert yxz["euler_convention"]["euler_seq"] == "YXZ"
+    net = (runs / "synthetic" / "posenet_euler_small-eulerloss" / "train_val.prototxt").read_text()
+    assert net.count('type: "EulerLoss"') == 3 and net.count('type: "EuclideanLoss"') == 3
     assert (runs / "synthetic" / "sweep.png").stat().st_size > 1000
     assert "beta = 10" in (runs / "synthetic" / "sweep.md").read_text()
 

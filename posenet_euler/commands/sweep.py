@@ -22,6 +22,12 @@ def register(sub):
     p.add_argument("scene", nargs="?", default="synthetic")
     p.add_argument("--betas", default="1,10,100,500,2000", help="β values of the quaternion loss")
     p.add_argument("--w2", default="0.3,1,3", help="w2 values of the Euler loss")
+    p.add_argument("--euler-seqs", default="ZYX,YXZ",
+                   help="Euler sequences to compare with w2 = 1 (the first is the default; give one "
+                        "whose first axis is the world's vertical: Z for z-up scenes such as the "
+                        "synthetic one, Y for 7-Scenes' y-down world)")
+    p.add_argument("--no-euler-loss", action="store_true",
+                   help="skip the EuclideanLoss vs EulerLoss (wrapped difference) comparison")
     p.add_argument("--euler-model", default="posenet_euler_small")
     p.add_argument("--quaternion-model", default="posenet_quaternion_small")
     add_run_arguments(p)
@@ -45,11 +51,25 @@ def run(args) -> int:
             results.append({"model": model, "weight": key, "value": v, "iterations": r.max_iter,
                             **{k: s[k] for k in ("median_position_m", "median_orientation_deg",
                                                  "mean_position_m", "mean_orientation_deg")}})
+    variants = [(f"seq{q}", {"euler_seq": q}) for q in args.euler_seqs.split(",")[1:] if q]
+    if not args.no_euler_loss:
+        variants.append(("eulerloss", {"euler_loss": True}))
+    for tag, kw in variants:
+        r = experiment.prepare(args.scene, args.euler_model, runs=args.runs, data=args.data,
+                               tag=tag, iterations=args.iterations, workers=args.workers, **kw)
+        s = experiment.evaluate_run(r, experiment.train(r, gpu=args.gpu), gpu=args.gpu, plots=False)
+        what = (f"Euler sequence {kw['euler_seq']}" if "euler_seq" in kw else "EulerLoss (wrapped)")
+        results.append({"model": args.euler_model, "weight": what, "value": 1.0,
+                        "iterations": r.max_iter,
+                        **{k: s[k] for k in ("median_position_m", "median_orientation_deg",
+                                             "mean_position_m", "mean_orientation_deg")}})
     out = Path(args.runs) / Path(args.scene).name
-    lines = ["| model | weight | median position | median orientation | mean position | "
+    lines = ["| model | setting | median position | median orientation | mean position | "
              "mean orientation |", "|---|---|---|---|---|---|"]
     for x in results:
-        lines.append(f"| {x['model']} | {x['weight']} = {x['value']:g} | {x['median_position_m']:.3f} m"
+        setting = (f"{x['weight']} = {x['value']:g}" if x["weight"] in ("beta", "w2")
+                   else f"{x['weight']}, w2 = 1")
+        lines.append(f"| {x['model']} | {setting} | {x['median_position_m']:.3f} m"
                      f" | {x['median_orientation_deg']:.2f}° | {x['mean_position_m']:.3f} m | "
                      f"{x['mean_orientation_deg']:.2f}° |")
     table = "\n".join(lines) + "\n"

@@ -1,0 +1,54 @@
+"""``posenet-euler time``: per-layer forward/backward times like ``caffe time``."""
+import io
+
+import pytest
+
+from posenet_euler import Net, log
+from posenet_euler.cli import main
+from posenet_euler.profile import benchmark
+
+NET = """
+name: "t"
+layer { name: "data" type: "Input" top: "data" top: "label"
+        input_param { shape { dim: 2 dim: 3 dim: 8 dim: 8 } shape { dim: 2 dim: 4 } } }
+layer { name: "conv" type: "Convolution" bottom: "data" top: "conv"
+        convolution_param { num_output: 4 kernel_size: 3 weight_filler { type: "xavier" } } }
+layer { name: "relu" type: "ReLU" bottom: "conv" top: "conv" }
+layer { name: "pool" type: "Pooling" bottom: "conv" top: "pool" pooling_param { pool: MAX kernel_size: 2 stride: 2 } }
+layer { name: "fc" type: "InnerProduct" bottom: "pool" top: "fc" inner_product_param { num_output: 4 } }
+layer { name: "loss" type: "EuclideanLoss" bottom: "fc" bottom: "label" top: "loss" }
+"""
+
+
+def test_benchmark_reports_every_layer():
+    net = Net(NET)
+    res = benchmark(net, iterations=2, inputs={})
+    assert [l["name"] for l in res["layers"]] == net.layer_names
+    by = {l["name"]: l for l in res["layers"]}
+    assert by["conv"]["forward_ms"] > 0 and by["conv"]["backward_ms"] > 0
+    assert by["data"]["backward_ms"] == 0
+    assert len(res["per_iteration_ms"]) == 2
+    assert res["forward_backward_ms"] == pytest.approx(res["forward_ms"] + res["backward_ms"])
+
+
+def test_time_command_prints_caffe_shaped_lines(tmp_path):
+    model = tmp_path / "net.prototxt"
+    model.write_text(NET)
+    buf = io.StringIO()
+    log.set_stream(buf)
+    try:
+        assert main(["time", "--model", str(model), "--iterations", "2", "--batch", "3"]) == 0
+    finally:
+        log.set_stream(None)
+    out = buf.getvalue()
+    for want in ("*** Benchmark begins ***", "Iteration: 2 forward-backward time:",
+                 "conv\tforward:", "conv\tbackward:", "Average Forward pass:",
+                 "Average Backward pass:", "Average Forward-Backward:", "*** Benchmark ends ***"):
+        assert want in out, want
+
+
+def test_time_command_rejects_zero_iterations(tmp_path, capsys):
+    model = tmp_path / "net.prototxt"
+    model.write_text(NET)
+    assert main(["time", "--model", str(model), "--iterations", "0"]) == 2
+    assert "at least 1" in capsys.readouterr().err
