@@ -302,8 +302,22 @@ def main(argv=None) -> int:
                   f"(CPU share {res[key]['_run']['cpu_share']})", flush=True)
         write(res, out)
 
-    step("train", [bt, "--baseline", "--batch", str(a.batch), "--iters", str(iters),
-                   "--warmup", str(warm)], 260, 240)
+    train_cmd = [bt, "--baseline", "--batch", str(a.batch), "--iters", str(iters), "--warmup",
+                 str(warm)]
+    step("train", train_cmd, 260, 240)
+    # Other processes on a shared machine can take most of the cores for a minute; then the
+    # headline figure is measured once more (if the budget allows) and the run that got the
+    # larger CPU share is kept, the other recorded beside it.
+    first = res["train"]
+    if first.get("status") == "ok" and first["_run"]["cpu_share"] < 0.75 and left(330) > 60:
+        print("[bench] train: the machine was busy, measuring once more", flush=True)
+        step("train", train_cmd, 200, 330)
+        second = res["train"]
+        keep, other = ((second, first) if second.get("status") == "ok"
+                       and second["_run"]["cpu_share"] > first["_run"]["cpu_share"]
+                       else (first, second))
+        res["train"], res["train_other_run"] = keep, other
+        write(res, out)
     step("layers", [str(HERE / "bench_layers.py"), "--batch", str(a.batch), "--iterations",
                     "1" if a.quick else "2"], 90, 180)
     frames = "100,400" if a.quick else "1000,4000"

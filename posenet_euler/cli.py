@@ -36,14 +36,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except PosenetEulerError as exc:
-        print(f"posenet-euler {args.command}: error: {exc}", file=sys.stderr)
+    except (PosenetEulerError, FileNotFoundError, IsADirectoryError, NotADirectoryError) as exc:
+        msg = exc if isinstance(exc, PosenetEulerError) else f"{exc.strerror}: {exc.filename}"
+        print(f"posenet-euler {args.command}: error: {msg}", file=sys.stderr)
         sub = getattr(args, "_parser", None)
         if sub is not None:
             sub.print_usage(sys.stderr)
-        return 2
-    except FileNotFoundError as exc:
-        print(f"posenet-euler {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"posenet-euler {args.command}: interrupted", file=sys.stderr)

@@ -133,6 +133,8 @@ class Layer(nn.Module):
         self.bottom_shapes = [tuple(int(d) for d in s) for s in bottom_shapes]
         tops = self.setup(self.bottom_shapes)
         self.top_shapes = [tuple(int(d) for d in s) for s in tops]
+        for t, s in zip(param.top, self.top_shapes):
+            self._check_size(s, f"top blob '{t}'")
         if len(self.top_shapes) != len(param.top):
             raise self.error(f"produces {len(self.top_shapes)} tops but the prototxt names "
                              f"{len(param.top)}")
@@ -153,9 +155,23 @@ class Layer(nn.Module):
                 want = f"{lo} to {hi}"
             raise self.error(f"takes {want} {what} blob(s), got {n}")
 
+    def _check_size(self, shape: Shape, what: str) -> None:
+        """Caffe's Blob::Reshape checks: no negative axis, at most INT_MAX elements (a typo'd size
+        must not make torch allocate gigabytes)."""
+        if any(d < 0 for d in shape):
+            raise self.error(f"{what} would have a negative dimension: shape {shape}")
+        count = 1
+        for d in shape:
+            count *= d
+        if count > 2 ** 31 - 1:
+            raise self.error(f"{what} of shape {shape} has {count} elements, more than Caffe's "
+                             f"limit of 2**31 - 1")
+
     def add_blob(self, shape: Shape, filler=None, requires_grad: bool = True) -> nn.Parameter:
         from .fillers import fill
-        t = torch.zeros(tuple(int(s) for s in shape), dtype=torch.float32)
+        shape = tuple(int(s) for s in shape)
+        self._check_size(shape, f"parameter blob {len(self.blobs)}")
+        t = torch.zeros(shape, dtype=torch.float32)
         if filler is not None:
             fill(t, filler, self.ctx.generator, self)
         p = nn.Parameter(t, requires_grad=requires_grad)

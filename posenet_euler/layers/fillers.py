@@ -51,6 +51,10 @@ def fill(t: torch.Tensor, filler, gen: torch.Generator, layer=None) -> torch.Ten
             t.uniform_(0.0, 1.0, generator=gen)
             rows = t.view(t.shape[0], -1)
             rows.div_(rows.sum(dim=1, keepdim=True))
+        elif kind in ("xavier", "msra") and _norm(filler, t) <= 0:
+            # Caffe CHECKs blob->count(); a zero fan (an axis of size 0) would divide by zero.
+            raise _err(layer, f"{kind} filler needs a blob with non-zero fans, got shape "
+                              f"{tuple(t.shape)}")
         elif kind == "xavier":
             scale = math.sqrt(3.0 / _norm(filler, t))
             t.uniform_(-scale, scale, generator=gen)

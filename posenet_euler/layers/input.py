@@ -22,6 +22,7 @@ class InputLayer(Layer):
         for t, s in zip(self.param.top, shapes):
             if any(d < 0 for d in s):
                 raise self.error(f"input '{t}' has a negative dimension in shape {s}")
+            self._check_size(s, f"input '{t}'")
         # The last fed value is kept so forward() without arguments reuses it, like pycaffe's blobs.
         self._last = {t: torch.zeros(s) for t, s in zip(self.param.top, shapes)}
         return shapes

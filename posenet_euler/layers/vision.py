@@ -96,10 +96,13 @@ class _ConvBase(_Weighted):
             wshape = (channels, self.num_output // self.group, *self.kernel)
         else:
             wshape = (self.num_output, channels // self.group, *self.kernel)
+        # The top's size first: a kernel larger than the padded input must fail before its
+        # (possibly huge) weights are allocated and filled.
+        out = first[:self.axis] + (self.num_output,) + tuple(self._out_size(first[self.axis + 1:]))
+        self._check_size(out, f"top blob '{self.param.top[0]}'")
         self.add_blob(wshape, cp.weight_filler)
         if cp.bias_term:
             self.add_blob((self.num_output,), cp.bias_filler)
-        out = first[:self.axis] + (self.num_output,) + tuple(self._out_size(first[self.axis + 1:]))
         return [out] * len(self.param.top)
 
     def _out_size(self, spatial) -> list[int]:
