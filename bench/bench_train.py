@@ -6,7 +6,9 @@ One iteration = forward + backward + SGD-momentum update (weight decay, lr_mult 
                  Data: random data, 6-float labels) -- the real training loop;
   * handwritten: the hand-written model + ``torch.optim.SGD(momentum, weight_decay, foreach)`` with
                  Caffe's per-parameter lr / decay multipliers as param groups (the same update rule,
-                 V = mu V + lr (g + wd w); w -= V, written as torch does it);
+                 V = mu V + lr (g + wd w); w -= V, written as torch does it); once with
+                 nn.LocalResponseNorm (as one writes it) and once with the project's LRN kernel,
+                 so that "same kernels" isolates what the prototxt-built graph itself costs;
   * fast paths:  our Net run through ``FastPath.apply`` + ``fp.backward`` + the solver's own
                  ``apply_update()``, against the same loop in plain fp32 ("fp32 loop").
 Runners are timed round-robin (one iteration each in turn) so that load from other processes hits all

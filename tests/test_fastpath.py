@@ -97,6 +97,14 @@ def _compare(fp: FastPath, loss_tol: float, grad_tol: float, phase="TEST", proto
         assert _rel(g, r) <= grad_tol, (fp.describe(), i, _rel(g, r))
 
 
+@pytest.fixture(autouse=True)
+def _subnormals_back_on():
+    # Building a Solver calls torch.set_flush_denormal(True) for the whole process; hypothesis
+    # tests that later run in the same worker (test_geometry) then refuse to start.
+    yield
+    torch.set_flush_denormal(False)
+
+
 @pytest.fixture
 def captured_log():
     buf = io.StringIO()
