@@ -256,6 +256,8 @@ class Net(nn.Module):
         if unknown:
             raise NetError(f"forward() got values for {sorted(unknown)}, which are not input blobs of "
                            f"net '{self.name}' (inputs: {self.inputs})")
+        # Drop the previous pass's blobs first, so two iterations' activations never coexist.
+        self.blobs, self.loss = OrderedDict(), None
         blobs: "OrderedDict[str, torch.Tensor]" = OrderedDict()
         loss = None
         for idx, layer in enumerate(self.layer_list):

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -14,6 +15,16 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     import torch
 
     torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True)
+def _no_flush_denormal_leak():
+    """The solver turns on flush-to-zero for its process; later tests in the same worker (e.g.
+    hypothesis with subnormal floats) must see the default again."""
+    yield
+    torch_mod = sys.modules.get("torch")
+    if torch_mod is not None:
+        torch_mod.set_flush_denormal(False)
 
 
 @pytest.fixture(scope="session")
