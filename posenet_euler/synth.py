@@ -100,26 +100,21 @@ def world_rotation(world: str = "z-up") -> np.ndarray:
     return Y_DOWN.copy() if world == "y-down" else np.eye(3)
 
 
-def to_world(T, world: str = "z-up") -> np.ndarray:
-    """Room-frame camera-to-world poses (..., 4, 4) as written in ``world``: ``W @ T``."""
-    T = np.asarray(T, float)
-    if world == "z-up":
-        world_rotation(world)
-        return T.copy()
+def _world4(world: str) -> np.ndarray:
+    """The 4×4 form of :func:`world_rotation` (which also validates ``world``)."""
     W = np.eye(4)
     W[:3, :3] = world_rotation(world)
-    return W @ T
+    return W
+
+
+def to_world(T, world: str = "z-up") -> np.ndarray:
+    """Room-frame camera-to-world poses (..., 4, 4) as written in ``world``: ``W @ T``."""
+    return _world4(world) @ np.asarray(T, float)
 
 
 def from_world(T, world: str = "z-up") -> np.ndarray:
     """Inverse of :func:`to_world`: pose files' poses back in the room frame the renderer uses."""
-    T = np.asarray(T, float)
-    if world == "z-up":
-        world_rotation(world)
-        return T.copy()
-    W = np.eye(4)
-    W[:3, :3] = world_rotation(world)
-    return W.T @ T
+    return _world4(world).T @ np.asarray(T, float)
 
 
 def pose_matrix(position, heading, pitch, roll):

@@ -27,6 +27,24 @@ def _no_flush_denormal_leak():
         torch_mod.set_flush_denormal(False)
 
 
+@pytest.fixture
+def logbuf():
+    """Tiny nets run fastest on one thread; log lines go to a buffer the test can read."""
+    import io
+
+    import torch
+
+    from posenet_euler import log
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    buf = io.StringIO()
+    log.set_stream(buf)
+    yield buf
+    log.set_stream(None)
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="session")
 def golden_dir() -> Path:
     """Caffe's golden outputs: $POSENET_EULER_GOLDEN or <repo>/../shared/caffe_golden.

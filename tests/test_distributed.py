@@ -3,7 +3,6 @@ twice the batch, exact resume under torchrun, a SIGINT on one rank, a NaN on one
 HDF5Data sharding, and the flag errors."""
 from __future__ import annotations
 
-import io
 import json
 import os
 import re
@@ -18,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 
-from posenet_euler import cli, get_solver, log
+from posenet_euler import cli, get_solver
 from posenet_euler.caffe import read_solverstate
 from posenet_euler.caffe.io import read_caffemodel
 from posenet_euler.distributed import Env, env_from_os, worker_device
@@ -105,17 +104,6 @@ def two_ranks(tmp_path_factory):
              "--cpu-procs", "2")
     assert r.returncode == 0, r.stderr
     return folder, r.stderr
-
-
-@pytest.fixture
-def logbuf():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    buf = io.StringIO()
-    log.set_stream(buf)
-    yield buf
-    log.set_stream(None)
-    torch.set_num_threads(threads)
 
 
 def test_hdf5_shards_are_the_single_process_batch(tmp_path):

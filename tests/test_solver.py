@@ -2,7 +2,6 @@
 snapshots, restore errors, NaN losses and requested actions."""
 from __future__ import annotations
 
-import io
 import math
 from pathlib import Path
 
@@ -34,15 +33,9 @@ layer { name: "loss" type: "EuclideanLoss" bottom: "pred" bottom: "label" top: "
 
 
 @pytest.fixture(autouse=True)
-def quiet_one_thread():
-    """Tiny nets run fastest on one thread; log lines go to a buffer the test can read."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    buf = io.StringIO()
-    log.set_stream(buf)
-    yield buf
-    log.set_stream(None)
-    torch.set_num_threads(threads)
+def quiet_one_thread(logbuf):
+    """Every test here runs on one thread with its log lines in a buffer (conftest's logbuf)."""
+    return logbuf
 
 
 def make_case(folder: Path, solver_text: str, batch: int = 4, rows: int = 12, nan_row=None) -> Path:

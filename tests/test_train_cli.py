@@ -2,7 +2,6 @@
 process, and a SIGINT that leaves a loadable snapshot."""
 from __future__ import annotations
 
-import io
 import os
 import re
 import signal
@@ -14,9 +13,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-import torch
 
-from posenet_euler import cli, get_solver, log
+from posenet_euler import cli, get_solver
 from posenet_euler.caffe import read_solverstate
 
 REPO = Path(__file__).resolve().parent.parent
@@ -58,17 +56,6 @@ def make_case(folder: Path, extra: str = "") -> Path:
     path.write_text('net: "net.prototxt"\nbase_lr: 0.05 momentum: 0.9 lr_policy: "step" gamma: 0.5 '
                     'stepsize: 3 weight_decay: 0.001\nrandom_seed: 5\nsolver_mode: CPU\n' + extra)
     return path
-
-
-@pytest.fixture
-def logbuf():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    buf = io.StringIO()
-    log.set_stream(buf)
-    yield buf
-    log.set_stream(None)
-    torch.set_num_threads(threads)
 
 
 def _env():
