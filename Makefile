@@ -28,6 +28,8 @@ RUNS     ?= runs
 # PoseNet's released prototxt uses 500, inside its indoor 120-750 and outdoor 250-2000 ranges).
 BETA_DEFAULT    ?= 500
 BETA_KingsCollege ?= 500
+# The synthetic hall (30 m, cameras over 11 x 14 m): 2000 beat 500 on the small net (model card).
+BETA_synthetic  ?= 2000
 BETA            ?= $(or $(BETA_$(SCENE)),$(BETA_DEFAULT))
 SWEEP_ITERS     ?= 1500
 SWEEP_BETAS     ?= 1,10,100,500,2000
@@ -65,7 +67,7 @@ $(DATA)/7scenes/synthetic/TrainSplit.txt: | $(STAMP)
 synth: $(DATA)/7scenes/synthetic/TrainSplit.txt
 
 demo: $(STAMP) synth
-	$(CLI) demo --data $(DATA) --runs $(RUNS) $(GPUFLAG) $(ITERFLAG)
+	$(CLI) demo --data $(DATA) --runs $(RUNS) --beta $(BETA_synthetic) $(GPUFLAG) $(ITERFLAG)
 
 lmdb: $(STAMP) $(if $(filter synthetic,$(SCENE)),synth)
 	$(CLI) lmdb $(SCENE) --data $(DATA) --out $(DATA)/lmdb/$(SCENE)

@@ -41,6 +41,32 @@ def _raw_read_rate(path: Path, min_seconds: float = 1.0) -> tuple[float, float]:
             return n / dt, 1e6 * (time.process_time() - c0) / n
 
 
+def _float_floor_rate(path: Path, crop: int, batch: int, min_seconds: float = 1.0) -> float:
+    """Images/s of the least any host-side Data layer must do per image: write its float32 crop
+    (uint8 -> float32 cast-copy, no mean, no decode) into a batch buffer.  Bounds the Data layer
+    from above on this machine; the raw read writes a quarter of these bytes."""
+    env = open_env(path)
+    imgs = []
+    with env.begin() as txn:
+        for _, buf in txn.cursor():
+            d = caffe_pb2.Datum()
+            d.ParseFromString(buf)
+            imgs.append(np.frombuffer(d.data, np.uint8).reshape(d.channels, d.height, d.width))
+            if len(imgs) == batch:
+                break
+    ho, wo = (d.height - crop) // 2, (d.width - crop) // 2
+    srcs = [im[:, ho:ho + crop, wo:wo + crop] for im in imgs]   # distinct records: no cache reuse
+    out = np.empty((batch, d.channels, crop, crop), np.float32)
+    n, t0 = 0, time.perf_counter()
+    while True:
+        for i, src in enumerate(srcs):
+            out[i] = src
+        n += len(srcs)
+        dt = time.perf_counter() - t0
+        if dt >= min_seconds:
+            return n / dt
+
+
 def _data_layer_rate(out: Path, batch: int, crop: int, iters: int, step_seconds: float,
                      seed: int = 0, threads: int | None = None) -> dict:
     from posenet_euler import Net
@@ -84,8 +110,10 @@ def run(images: int = 256, workers: int = 2, batch: int = 64, crop: int = 224, i
             workers=workers, progress=False))
         build_s = time.perf_counter() - t0
         cpu_ms = manifest["build"]["decode_cpu_ms_per_frame"]
+        write_s = manifest["build"]["seconds"]    # decode, resize, Datums, LMDB, mean: per frame
         n_frames = images + 8
         raw, raw_cpu = _raw_read_rate(out / "train_lmdb")
+        floor = _float_floor_rate(out / "train_lmdb", crop, batch)
         free = _data_layer_rate(out, batch, crop, iters, 0.0, threads=threads)
         busy = _data_layer_rate(out, batch, crop, max(10, iters // 3), step_ms / 1e3,
                                 threads=threads)
@@ -94,7 +122,11 @@ def run(images: int = 256, workers: int = 2, batch: int = 64, crop: int = 224, i
             "build_workers": workers,
             "build_images": n_frames,
             "source_png_kb": round(float(png_kb), 1),
-            "lmdb_build_images_per_s": round(n_frames / build_s, 1),
+            "lmdb_build_images_per_s": round(n_frames / write_s, 1),
+            # build_scene end to end: also the pose report's histogram plot (matplotlib), a
+            # fixed ~1-2 s per build that a 264-frame benchmark does not amortise
+            "lmdb_build_end_to_end_images_per_s": round(n_frames / build_s, 1),
+            "lmdb_build_fixed_seconds": round(build_s - write_s, 2),
             "lmdb_build_decode_cpu_ms_per_image": cpu_ms,
             # what `workers` uncontended cores would reach (the main process only writes)
             "lmdb_build_images_per_s_cpu_bound": round(workers * 1e3 / cpu_ms, 1),
@@ -103,6 +135,8 @@ def run(images: int = 256, workers: int = 2, batch: int = 64, crop: int = 224, i
             "data_layer_images_per_s": round(free["images_per_s"], 1),
             "data_layer_cpu_us_per_image": round(free["cpu_us_per_image"], 1),
             "data_layer_vs_raw_read": round(free["images_per_s"] / raw, 3),
+            "float32_crop_write_floor_images_per_s": round(floor, 1),
+            "float32_floor_vs_raw_read": round(floor / raw, 3),
             "data_wait_per_iter_ms_no_compute": round(free["wait_per_iter_ms"], 2),
             f"data_wait_per_iter_ms_with_{step_ms:g}ms_step": round(busy["wait_per_iter_ms"], 2),
             "batch": batch, "crop": crop, "image_size": "455x256",

@@ -192,11 +192,13 @@ def prepare(scene: str, model: str, *, runs="runs", data="data", tag: str | None
     return Run(scene, spec, folder, db, solver.max_iter)
 
 
-def train(run: Run, weights: str | None = None, gpu: str | None = None) -> Path:
-    """``posenet-euler train`` on the run's solver, logging to ``train.log`` too."""
+def train(run: Run, weights: str | None = None, gpu: str | None = None,
+          extra: list[str] | tuple = ()) -> Path:
+    """``posenet-euler train`` on the run's solver, logging to ``train.log`` too; ``extra``: more
+    train flags (the fast paths, :func:`posenet_euler.fastpath.to_argv`)."""
     from .cli import main as cli_main
 
-    argv = ["train", "--solver", str(run.solver), "--progress_seconds", "30"]
+    argv = ["train", "--solver", str(run.solver), "--progress_seconds", "30", *extra]
     if weights:
         argv += ["--weights", weights]
     if gpu is not None and gpu != "":

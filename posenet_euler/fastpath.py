@@ -170,12 +170,17 @@ class FastPath:
     def backward(self, loss: torch.Tensor, params) -> bool:
         """``loss.backward()``; with fp16 AMP the loss is scaled and the diffs unscaled afterwards.
         Returns False when the step must be skipped (fp16 overflow: the diffs held inf/nan; the
-        scale is then halved), True otherwise."""
+        scale is then halved, every diff cleared), True otherwise.  Diffs already accumulated
+        (earlier ``iter_size`` passes, unscaled already) are set aside so only this pass's are
+        unscaled, then added back."""
         if self.amp_dtype != torch.float16:
             loss.backward()
             return True
-        (loss * self._scale).backward()
-        inv = 1.0 / self._scale
+        params = list(params)
+        kept = [p.grad for p in params]
+        for p in params:
+            p.grad = None
+        (loss.float() * self._scale).backward()      # an fp16 loss times 2**16 overflows itself
         grads = [p.grad for p in params if p.grad is not None]
         finite = True
         if grads:
@@ -190,7 +195,10 @@ class FastPath:
             for p in params:
                 p.grad = None
             return False
-        torch._foreach_mul_(grads, inv)
+        torch._foreach_mul_(grads, 1.0 / self._scale)
+        for p, g in zip(params, kept):
+            if g is not None:
+                p.grad = g if p.grad is None else p.grad.add_(g)
         self._good_steps += 1
         if self._good_steps >= 2000:
             self._scale *= 2.0
@@ -207,3 +215,13 @@ def add_arguments(p) -> None:
                    help="mixed precision autocast (not Caffe-faithful; default float32)")
     p.add_argument("--cudnn-benchmark", dest="cudnn_benchmark", action="store_true",
                    help="let cuDNN autotune convolution algorithms (GPU)")
+
+
+def to_argv(args) -> list[str]:
+    """The fast-path flags of parsed ``args`` as ``posenet-euler train`` arguments (for the
+    commands that run ``train`` as a child: run, demo, sweep, multi-process training)."""
+    out = [f"--{flag.replace('_', '-')}" for flag in ("channels_last", "compile", "cudnn_benchmark")
+           if getattr(args, flag, False)]
+    if getattr(args, "amp", None):
+        out.append(f"--amp={args.amp}")
+    return out

@@ -1,27 +1,35 @@
 """A synthetic textured room rendered in the exact Microsoft 7-Scenes layout (nothing to download).
 
-Frames: world frame is **z-up**, metres: the room spans ``ROOM_MIN``..``ROOM_MAX`` with the floor at
-z = 0.  Camera frame is 7-Scenes/OpenCV: x right, y down, z forward (optical axis).  Each
-``frame-NNNNNN.pose.txt`` is the 4x4 camera-to-world matrix ``[R | t]`` with R's columns the camera
-axes in world coordinates and t the camera centre.  Heading is the azimuth of the optical axis,
-``atan2(f_y, f_x)`` (0 = looking along world +x, counter-clockwise positive); pitch is its elevation
-(positive up); roll turns right-handedly about the optical axis (image x towards image y).
-Intrinsics are the 7-Scenes Kinect's (fx = fy = 585, cx = 320, cy = 240 at 640x480), scaled per
-axis for other sizes.  Each frame is rendered from its pose exactly as the pose.txt text reads.
+Frames: world frame is **z-up**, metres: the hall spans ``ROOM_MIN``..``ROOM_MAX`` (30 x 28 x 12 m)
+with the floor at z = 0.  The room model (walls, boxes, textures) is written in model units of
+``SCALE`` metres; poses and scene.json are in metres.  Camera frame is 7-Scenes/OpenCV: x right,
+y down, z forward (optical axis).  Each ``frame-NNNNNN.pose.txt`` is the 4x4 camera-to-world matrix
+``[R | t]`` with R's columns the camera axes in world coordinates and t the camera centre.  Heading
+is the azimuth of the optical axis, ``atan2(f_y, f_x)`` (0 = looking along world +x,
+counter-clockwise positive); pitch is its elevation (positive up); roll turns right-handedly about
+the optical axis (image x towards image y).  Intrinsics are the 7-Scenes Kinect's (fx = fy = 585,
+cx = 320, cy = 240 at 640x480), scaled per axis for other sizes.  Each frame is rendered from its
+pose exactly as the pose.txt text reads.
+
+Scale.  The paper weighs metres and degrees alike (w1 = w2 = 1), which presumes scenes where the
+two errors are comparable, like Cambridge Landmarks.  In a 7.5 m room with +-1.4 m of camera
+motion the degree term outweighed position ~80-fold and the small Euler net learnt orientation
+only (0.65 m median of a 1.10 m baseline); the same images with every length times ``SCALE`` = 4
+gave 14 % and 18 % of the mean-pose baseline in position and orientation.
 
 Poses.  A small CNN trained on a few separate trajectories did not beat the mean pose on a distinct
 test trajectory, so training views here cover the test region densely.  Training sequences are
 fast bouncing Lissajous paths (a smoothed triangle wave per coordinate: near-uniform density, no
 clumping at the box faces) filling the region ``REGION_CENTER +- REGION_HALF`` in (x, y), heading
-``+-HEADING_HALF`` deg around +x, pitch ``+-PITCH_HALF``, roll ``+-ROLL_HALF``; they move ~15 cm
-and ~9 deg per frame (like a 30 Hz video kept every ~10th frame).  Camera height follows a smooth
-function of the floor position (``camera_height``, spanning ~0.45 m) plus a +-4 cm wobble, so the
+``+-HEADING_HALF`` deg around +x, pitch ``+-PITCH_HALF``, roll ``+-ROLL_HALF``; they move ~1.1 m
+and ~3 deg per frame (like a video kept every ~10th frame).  Camera height follows a smooth
+function of the floor position (``camera_height``, spanning ~1.8 m) plus a +-16 cm wobble, so the
 (x, y, z, heading) region is effectively 3-D and 1200 frames fill it: for 40 seeds, every test
-frame has a training frame within 0.3 m and 15 deg.  Test sequences are slower (~4 cm, ~2 deg per
-frame), distinct paths inside 80 % of the same ranges, passing between the training paths.  Cycles
-per sequence are fixed, so ``n`` only sets how densely a sequence samples its path.  The optional
-``spin`` sequence turns the heading through one full 360 deg from a random start (crossing
-+-180 deg once).
+frame has a training frame within 1.3 m and 12 deg (about a tenth of the region's 11 x 14 m).
+Test sequences are slower (~0.3 m, ~1 deg per frame), distinct paths inside 80 % of the same
+ranges, passing between the training paths.  Cycles per sequence are fixed, so ``n`` only sets how
+densely a sequence samples its path.  The optional ``spin`` sequence turns the heading through one
+full 360 deg from a random start (crossing +-180 deg once).
 
 World frame of the pose files.  ``world="z-up"`` (default) writes the room frame above.
 ``world="y-down"`` writes every pose as ``W @ T`` with the fixed rotation :data:`Y_DOWN` (world
@@ -52,12 +60,19 @@ import numpy as np
 
 from .errors import ConfigError
 
-GENERATOR_VERSION = 1
-ROOM_MIN = np.array([-3.5, -3.5, 0.0])
-ROOM_MAX = np.array([4.0, 3.5, 3.0])
-REGION_CENTER = np.array([-1.0, 0.0, 1.3])
-REGION_HALF = np.array([1.0, 1.0])
-HEADING_HALF, PITCH_HALF, ROLL_HALF = 60.0, 15.0, 5.0      # degrees
+GENERATOR_VERSION = 2
+# Metres per unit of the room model below (walls, boxes, textures and the region are written in
+# model units; poses and scene.json are in metres).  The paper's w1 = w2 = 1 presumes that a metre
+# of position error and a degree of orientation error are comparable, as on Cambridge Landmarks;
+# at SCALE 1 (a 7.5 m room, cameras within +-1.4 m) the degree term outweighed position ~80-fold
+# and the small Euler net learnt orientation only, while at 4 the same images give both.
+SCALE = 4.0
+_ROOM_LO = np.array([-3.5, -3.5, 0.0])
+_ROOM_HI = np.array([4.0, 3.5, 3.0])
+ROOM_MIN, ROOM_MAX = SCALE * _ROOM_LO, SCALE * _ROOM_HI
+REGION_CENTER = SCALE * np.array([-0.9, 0.0, 1.3])
+REGION_HALF = SCALE * np.array([1.4, 1.8])
+HEADING_HALF, PITCH_HALF, ROLL_HALF = 20.0, 5.0, 2.0      # degrees
 KINECT = dict(fx=585.0, fy=585.0, cx=320.0, cy=240.0, width=640, height=480)
 DEFAULT_FRAMES = {"train": 300, "test": 200, "spin": 360}
 _KIND_CODE = {"train": 1, "test": 2, "spin": 3}
@@ -89,8 +104,8 @@ def _softtri(x, k=0.97):
 
 def camera_height(x, y):
     """Camera height (m) over floor position (x, y): a smooth field spanning about 0.5 m."""
-    dx, dy = x - REGION_CENTER[0], y - REGION_CENTER[1]
-    return REGION_CENTER[2] + 0.22 * np.sin(1.4 * dx + 0.5) * np.cos(1.2 * dy - 0.4)
+    dx, dy = (x - REGION_CENTER[0]) / SCALE, (y - REGION_CENTER[1]) / SCALE
+    return REGION_CENTER[2] + SCALE * 0.22 * np.sin(1.4 * dx + 0.5) * np.cos(1.2 * dy - 0.4)
 
 
 def world_rotation(world: str = "z-up") -> np.ndarray:
@@ -162,7 +177,7 @@ def trajectory(kind: str, n: int, seed: int = 0, index: int = 0) -> np.ndarray:
     cycles = cycles * rng.uniform(0.95, 1.05, 6)
     u = amp * _softtri(2 * np.pi * cycles * t[:, None] + rng.uniform(0, 2 * np.pi, 6))
     x, y = REGION_CENTER[:2, None] + REGION_HALF[:, None] * u[:, :2].T
-    z = camera_height(x, y) + 0.04 * u[:, 3]
+    z = camera_height(x, y) + SCALE * 0.04 * u[:, 3]
     if kind == "spin":
         heading = rng.uniform(-np.pi, np.pi) + 2 * np.pi * t
         heading = (heading + np.pi) % (2 * np.pi) - np.pi
@@ -276,7 +291,8 @@ _FACE_AXES = [(1, 2), (0, 2), (0, 1)]   # (a, b) world axes of a face by its nor
 def scene_description() -> dict:
     """The room's geometry, for scene.json."""
     return {"room_min": ROOM_MIN.tolist(), "room_max": ROOM_MAX.tolist(),
-            "objects": [{"min": list(lo), "max": list(hi)} for lo, hi, _ in _OBJECTS]}
+            "objects": [{"min": [SCALE * v for v in lo], "max": [SCALE * v for v in hi]}
+                        for lo, hi, _ in _OBJECTS]}
 
 
 # ----------------------------------------------------------------------------- rendering
@@ -319,9 +335,9 @@ def render_frame(pose, width: int = 640, height: int = 480, k: dict | None = Non
     d = [np.where(np.abs(c) < 1e-12, np.float32(1e-12), c) for c in d]
     inv = [np.float32(1.0) / c for c in d]
     pos = [c > 0 for c in d]
-    o = [np.float32(c) for c in pose[:3, 3]]
+    o = [np.float32(c) for c in pose[:3, 3] / SCALE]       # the ray caster works in model units
     # Room: the camera is inside, so each ray leaves through the nearest exit plane.
-    t_ex = [(np.where(pos[a], np.float32(ROOM_MAX[a] - o[a]), np.float32(ROOM_MIN[a] - o[a]))
+    t_ex = [(np.where(pos[a], np.float32(_ROOM_HI[a] - o[a]), np.float32(_ROOM_LO[a] - o[a]))
              * inv[a]) for a in range(3)]
     best = np.minimum(np.minimum(t_ex[0], t_ex[1]), t_ex[2])
     axis = np.where(best == t_ex[0], 0, np.where(best == t_ex[1], 1, 2))

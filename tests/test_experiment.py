@@ -43,6 +43,16 @@ def test_run_trains_evaluates_and_records(tiny):
     assert "synthetic_85x64/train_lmdb" in (folder / "train_val.prototxt").read_text()
 
 
+def test_run_passes_fast_paths_to_train(tiny):
+    folder = _small(tiny, "posenet_euler_small", "--channels-last", "--amp", "bf16",
+                    "--tag", "fast")
+    log_text = (folder / "train.log").read_text()
+    assert "channels_last memory format" in log_text and "amp bf16 autocast" in log_text
+    assert "Optimization Done." in log_text
+    plain = (_small(tiny, "posenet_euler_small", "--tag", "plain") / "train.log").read_text()
+    assert "Fast paths: none" in plain and "channels_last" not in plain
+
+
 def test_quaternion_run_with_beta(tiny):
     folder = _small(tiny, "posenet_quaternion_small", "--beta", "10", "--tag", "b10")
     net = (folder / "train_val.prototxt").read_text()
@@ -79,11 +89,17 @@ def test_mean_quaternion_ignores_sign_and_recovers_rotation():
 def test_demo_prints_both_losses_and_the_baseline(tiny, capsys):
     data, runs = tiny
     assert main(["demo", "--data", str(data), "--runs", str(runs), "--iterations", "2",
-                 "--workers", "1"]) == 0
+                 "--workers", "1", "--beta", "7"]) == 0
     out = capsys.readouterr().out
     assert "Euler loss" in out and "PoseNet quaternion loss" in out and "mean training pose" in out
     for model in ("posenet_euler_small", "posenet_quaternion_small", "mean_pose_baseline"):
         assert (runs / "synthetic" / model / "summary.json").is_file()
+    # --beta reaches the quaternion net only; the Euler net keeps w2 = 1
+    q = json.loads((runs / "synthetic" / "posenet_quaternion_small" / "run.json").read_text())
+    e = json.loads((runs / "synthetic" / "posenet_euler_small" / "run.json").read_text())
+    assert q["orientation_weight"] == 7.0 and e["orientation_weight"] is None
+    net = (runs / "synthetic" / "posenet_quaternion_small" / "train_val.prototxt").read_text()
+    assert "loss_weight: 7" in net and "loss_weight: 2.1" in net
     assert (runs / "synthetic" / "demo.md").read_text().count("\n") == 5
 
 

@@ -206,7 +206,10 @@ def test_small_nets_run_and_share_the_heads(model, label_dim):
     net = _train_net(MODELS / model / "train_val.prototxt", batch=4)
     _check_forward_backward(net, label_dim, batch=4, size=crop)
     full = read_net_param(MODELS / model.replace("_small", "") / "train_val.prototxt")
-    assert loss_weights(tv) == loss_weights(full)
+    # the same heads and weights; the small quaternion net's β is the synthetic hall's 2000
+    beta_ratio = 2000 / 500 if "quaternion" in model else 1
+    assert loss_weights(tv) == {k: v * (beta_ratio if k.endswith("_rot") else 1)
+                                for k, v in loss_weights(full).items()}
     heads = lambda n: [(l.name, list(l.bottom), list(l.top)) for l in n.layer if l.name.startswith(("cls", "loss"))
                        and l.type in ("InnerProduct", "EuclideanLoss")]
     assert heads(tv) == heads(full)

@@ -88,7 +88,9 @@ def test_camera_axes_and_world_z_up():
     for kind in ("train", "test", "spin"):
         P = synth.trajectory(kind, 100, 0)
         assert (P[:, 2, 1] < -0.9).all()               # image "down" points down the world z axis
-        assert (P[:, 2, 3] > 1.0).all() and (P[:, 2, 3] < 1.6).all()
+        # eye height 1.3 model units (~5.2 m in the 4x hall), +- the height field and wobble
+        z = P[:, 2, 3] / synth.SCALE
+        assert (z > 1.0).all() and (z < 1.6).all()
 
 
 def test_pose_angles_invert_pose_matrix():
@@ -152,7 +154,7 @@ def test_test_poses_lie_inside_the_training_region(seed):
     test = np.concatenate([synth.trajectory("test", n["test"], seed, i) for i in range(2)])
     dpos = np.linalg.norm(test[:, None, :3, 3] - train[None, :, :3, 3], axis=2)
     dhead = np.abs(_headings_deg(test)[:, None] - _headings_deg(train)[None])
-    near = (dpos < 0.3) & (dhead < 15)              # one training frame close in both at once
+    near = (dpos < 1.3) & (dhead < 12)              # one training frame close in both at once
     assert near.any(axis=1).all()
     lo, hi = train[:, :3, 3].min(0), train[:, :3, 3].max(0)
     assert (test[:, :3, 3] >= lo).all() and (test[:, :3, 3] <= hi).all()
@@ -169,8 +171,8 @@ def test_pose_region_ranges_and_smooth_paths():
         assert np.abs(r).max() <= synth.ROLL_HALF + 1e-6
         xy = P[:, :2, 3] - synth.REGION_CENTER[:2]
         assert (np.abs(xy) <= synth.REGION_HALF + 1e-9).all()
-        assert np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1).max() < 0.25
-        assert np.abs(np.diff(h)).max() < 15
+        assert np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1).max() < 0.3 * synth.SCALE
+        assert np.abs(np.diff(h)).max() < 5
     train = synth.trajectory("train", 300, 0)
     xy = (train[:, :2, 3] - synth.REGION_CENTER[:2]) / synth.REGION_HALF
     assert xy.min(0).max() < -0.9 and xy.max(0).min() > 0.9          # reaches the box faces

@@ -8,6 +8,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from ..fastpath import to_argv
 from .run import add_run_arguments
 
 MODELS = (("Euler loss (w1 = w2 = 1)", "posenet_euler_small"),
@@ -19,6 +20,8 @@ def register(sub):
                        description=__doc__)
     p.add_argument("--scene", default="synthetic", help="scene folder name under data/7scenes/")
     p.add_argument("--seed", type=int, default=0, help="seed of the rendered scene")
+    p.add_argument("--beta", type=float, help="β of the quaternion net's loss (default: its "
+                   "prototxt's, 2000, chosen for the synthetic hall)")
     add_run_arguments(p)
     p.set_defaults(func=run, _parser=p)
 
@@ -37,8 +40,9 @@ def run(args) -> int:
     rows = []
     for label, model in MODELS:
         r = experiment.prepare(args.scene, model, runs=args.runs, data=args.data,
-                               iterations=args.iterations, workers=args.workers)
-        weights = experiment.train(r, gpu=args.gpu)
+                               iterations=args.iterations, workers=args.workers,
+                               orientation_weight=args.beta if "quaternion" in model else None)
+        weights = experiment.train(r, gpu=args.gpu, extra=to_argv(args))
         rows.append((f"{label} [{model}]", experiment.evaluate_run(r, weights, gpu=args.gpu)))
     spec = experiment.model_spec(MODELS[0][1])
     base = mean_pose_baseline(experiment.lmdb_dir(args.data, args.scene, spec),

@@ -1,6 +1,7 @@
 """``posenet-euler run``: LMDB (if missing) → train → evaluate one model on one scene."""
 from __future__ import annotations
 
+from .. import fastpath
 from ..errors import ConfigError
 
 
@@ -10,6 +11,7 @@ def add_run_arguments(p) -> None:
     p.add_argument("--gpu", help="GPU id (default: CPU)")
     p.add_argument("--iterations", type=int, help="override the solver's max_iter")
     p.add_argument("--workers", type=int, help="LMDB build processes (default: all cores)")
+    fastpath.add_arguments(p)   # passed on to each `posenet-euler train`
 
 
 def register(sub):
@@ -37,7 +39,8 @@ def run(args) -> int:
     r = experiment.prepare(args.scene, args.model, runs=args.runs, data=args.data, tag=args.tag,
                            iterations=args.iterations, orientation_weight=args.beta,
                            workers=args.workers)
-    weights = experiment.train(r, weights=args.weights, gpu=args.gpu)
+    weights = experiment.train(r, weights=args.weights, gpu=args.gpu,
+                               extra=fastpath.to_argv(args))
     if not args.no_eval:
         experiment.evaluate_run(r, weights, gpu=args.gpu)
     print(f"{r.folder}: trained {r.max_iter} iterations -> {weights}")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ..fastpath import to_argv
 from .run import add_run_arguments
 
 
@@ -46,7 +47,7 @@ def run(args) -> int:
             r = experiment.prepare(args.scene, model, runs=args.runs, data=args.data,
                                    tag=f"{key}{v:g}", iterations=args.iterations,
                                    orientation_weight=v, workers=args.workers)
-            weights = experiment.train(r, gpu=args.gpu)
+            weights = experiment.train(r, gpu=args.gpu, extra=to_argv(args))
             s = experiment.evaluate_run(r, weights, gpu=args.gpu, plots=False)
             results.append({"model": model, "weight": key, "value": v, "iterations": r.max_iter,
                             **{k: s[k] for k in ("median_position_m", "median_orientation_deg",
@@ -57,7 +58,8 @@ def run(args) -> int:
     for tag, kw in variants:
         r = experiment.prepare(args.scene, args.euler_model, runs=args.runs, data=args.data,
                                tag=tag, iterations=args.iterations, workers=args.workers, **kw)
-        s = experiment.evaluate_run(r, experiment.train(r, gpu=args.gpu), gpu=args.gpu, plots=False)
+        weights = experiment.train(r, gpu=args.gpu, extra=to_argv(args))
+        s = experiment.evaluate_run(r, weights, gpu=args.gpu, plots=False)
         what = (f"Euler sequence {kw['euler_seq']}" if "euler_seq" in kw else "EulerLoss (wrapped)")
         results.append({"model": args.euler_model, "weight": what, "value": 1.0,
                         "iterations": r.max_iter,

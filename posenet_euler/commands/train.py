@@ -3,7 +3,9 @@
 Flags are Caffe's (``--solver``, ``--weights``, ``--snapshot``, ``--gpu``, ``--sigint_effect``,
 ``--sighup_effect``, ``--level``, ``--stage``; the single-dash spellings work too), plus
 ``--iterations`` to override max_iter and ``--progress_seconds`` for a progress line between the
-display lines of long runs.
+display lines of long runs.  ``--channels-last``, ``--compile``, ``--amp bf16|fp16`` and
+``--cudnn-benchmark`` opt into the fast paths of :mod:`posenet_euler.fastpath` (not Caffe-faithful;
+the log names each one on); float32, NCHW, eager is the default.
 
 Several GPUs (``--gpu 0,1`` / ``--gpu all``) or ``--cpu-procs N`` start one process per GPU (or N
 on the CPU) through :func:`posenet_euler.distributed.launch`; under ``torchrun`` the command joins
@@ -13,7 +15,7 @@ from __future__ import annotations
 
 import time
 
-from .. import log
+from .. import fastpath, log
 from ..errors import ConfigError
 
 SIGNAL_EFFECTS = ("stop", "snapshot", "none")
@@ -51,6 +53,7 @@ def register(sub):
     _flag(p, "progress_seconds", type=float, default=60.0,
           help="log a progress line (iteration, loss, lr, speed, time left) at most this often "
                "between display lines; 0 turns it off (default 60)")
+    fastpath.add_arguments(p)
     p.set_defaults(func=run, _parser=p)
     return p
 
@@ -99,7 +102,7 @@ def _child_argv(args) -> list[str]:
     out += [f"--sigint_effect={args.sigint_effect}", f"--sighup_effect={args.sighup_effect}",
             f"--level={args.level}", f"--stage={args.stage}",
             f"--progress_seconds={args.progress_seconds!r}"]
-    return out
+    return out + fastpath.to_argv(args)
 
 
 class Progress:
@@ -147,6 +150,7 @@ def run(args) -> int:
     elif args.weights:
         param.ClearField("weights")
         param.weights.append(args.weights)
+    fast = fastpath.FastPath.from_args(args)   # a bad --amp fails before any process starts
     if args.iterations is not None:
         if args.iterations < 0:
             raise ConfigError(f"--iterations must be >= 0, got {args.iterations}")
@@ -167,7 +171,8 @@ def run(args) -> int:
         log.info("Use CPU." if device.type == "cpu" else f"Use GPU with device ID {device.index}")
     try:
         with SignalHandler(args.sigint_effect, args.sighup_effect) as handler:
-            solver = solver_class(param.type)(param, device=device, source=source, dist=group)
+            solver = solver_class(param.type)(param, device=device, source=source, dist=group,
+                                              fastpath=fast)
             solver.set_action_function(handler.requested_action)
             solver.callbacks.append(Progress(args.progress_seconds, param.max_iter))
             if args.snapshot:

@@ -27,12 +27,14 @@ def solver_class(type_name: str) -> type[Solver]:
                           f"{', '.join(SOLVERS)})") from None
 
 
-def get_solver(solver, *, device=None, dist=None) -> Solver:
+def get_solver(solver, *, device=None, dist=None, fastpath=None) -> Solver:
     """The solver for a prototxt path, prototxt text or SolverParameter, chosen by its ``type``
     (a legacy ``solver_type`` enum is upgraded first, as Caffe does).  ``dist``: a
-    :class:`posenet_euler.distributed.Group` to make it one rank of a multi-process job."""
+    :class:`posenet_euler.distributed.Group` to make it one rank of a multi-process job;
+    ``fastpath``: a :class:`posenet_euler.fastpath.FastPath` (default: none, Caffe-faithful)."""
     param, source = read_param(solver)
-    return solver_class(param.type)(param, device=device, source=source, dist=dist)
+    return solver_class(param.type)(param, device=device, source=source, dist=dist,
+                                    fastpath=fastpath)
 
 
 __all__ = [

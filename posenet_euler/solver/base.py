@@ -14,6 +14,10 @@ share of the data; after the ``iter_size`` passes one all-reduce averages the di
 ranks' mean is what is smoothed and logged) and every rank's stop / snapshot request, so all ranks
 act on a signal at the same iteration; rank 0 alone tests, logs and writes snapshots, which hold
 every rank's random generators.  Without ``dist`` none of this runs.
+
+``fastpath`` (a :class:`posenet_euler.fastpath.FastPath`) opts into channels_last, torch.compile
+of the train net, AMP autocast and cudnn.benchmark; with fp16 an iteration whose diffs overflow
+skips its update (logged) and the loop goes on.  The default, all off, is the Caffe-faithful path.
 """
 from __future__ import annotations
 
@@ -30,6 +34,7 @@ from .. import log
 from ..caffe import caffe_pb2
 from ..caffe.io import read_solverstate, write_solverstate, array_to_blob, blob_to_array
 from ..errors import SolverError
+from ..fastpath import FastPath
 from . import nets as _nets
 from . import snapshot as _snap
 from .ranks import RanksMixin
@@ -42,7 +47,7 @@ class Solver(RanksMixin):
     TYPE = "?"
     HISTORY_COPIES = 1   # AdaDelta and Adam keep a second history, after the first, as Caffe
 
-    def __init__(self, solver, *, device=None, source=None, dist=None):
+    def __init__(self, solver, *, device=None, source=None, dist=None, fastpath=None):
         param, source = _nets.read_param(solver, source)
         self.param, self.source = param, source
         self.dist = dist
@@ -86,6 +91,14 @@ class Solver(RanksMixin):
         if dist is not None:
             dist.broadcast_(self.net.learnable_params())   # Caffe's NCCL Broadcast from root
             log.info(dist.describe(self.net))
+        # Before the histories: channels_last changes the parameters' memory format, and
+        # zeros_like gives each history its parameter's.  Test nets are not compiled (a second
+        # graph for a forward run every test_interval) but need the same memory format.
+        self.fastpath = fastpath or FastPath()
+        self._run = self.fastpath.apply(self.net)
+        if self.fastpath.channels_last:
+            for t in self.test_nets:
+                t.to(memory_format=torch.channels_last)
         log.info("Solver scaffolding done.")
         self.iter = 0
         self.current_step = 0
@@ -101,6 +114,8 @@ class Solver(RanksMixin):
         self._forwards = [0] * (1 + len(self.test_nets))   # per net, for exact resume
         self._bad_loss: float | None = None      # distributed: a non-finite loss, raised later
         self._deferred_snapshot = False          # distributed: a snapshot asked for in a test
+        self._skip_update = False                # fp16: the diffs overflowed in this iteration
+        self.skipped_updates = 0
         self.params = self.net.learnable_params()
         self.history = [torch.zeros_like(p.detach()) for _ in range(self.HISTORY_COPIES)
                         for p in self.params]
@@ -155,10 +170,15 @@ class Solver(RanksMixin):
             request = None
             if self.dist is not None:
                 loss, request = self._reduce_iteration(loss)
+                if self.fastpath.amp_dtype == torch.float16:   # one rank's overflow skips all
+                    self._skip_update = self.dist.sum(float(self._skip_update))[0] > 0
             self._update_smoothed_loss(loss, start_iter, p.average_loss)
             if display:
                 self._display()
-            self.apply_update()
+            if self._skip_update:
+                self._skipped_update()
+            else:
+                self.apply_update()
             self.iter += 1
             if request is None:
                 request = self.requested_action()
@@ -186,8 +206,8 @@ class Solver(RanksMixin):
             log.info("Optimization stopped early.")
             return
         if p.display and self.iter % p.display == 0:
-            with torch.no_grad():
-                self.net.forward()
+            with torch.no_grad(), self.fastpath.autocast():
+                self.net.forward()   # eager: a compiled forward would recompile for no_grad
             self._forwards[0] += 1
             loss = float(self.net.loss) if self.net.loss is not None else 0.0
             if self.dist is not None:
@@ -203,9 +223,11 @@ class Solver(RanksMixin):
         for q in self.params:
             q.grad = None
         self._bad_loss = None
+        self._skip_update = False
 
     def _forward_backward(self) -> float:
-        self.net.forward()
+        with self.fastpath.autocast():
+            self._run()
         self._forwards[0] += 1
         loss = self.net.loss
         if loss is None:
@@ -216,9 +238,18 @@ class Solver(RanksMixin):
                 self._non_finite(value)
             self._bad_loss = value   # every rank stops at the all-reduce, none updates
             return value
-        if loss.requires_grad:
-            loss.backward()
+        if loss.requires_grad and not self.fastpath.backward(loss, self.params):
+            self._skip_update = True
         return value
+
+    def _skipped_update(self) -> None:
+        """No update this iteration (GradScaler's skipped step); the lr schedule still advances
+        as it would have, so a skip moves no later learning rate."""
+        self.skipped_updates += 1
+        log.warning(f"Iteration {self.iter}, fp16 diffs overflowed: update skipped "
+                    f"({self.skipped_updates} skipped so far)")
+        if hasattr(self, "get_learning_rate"):
+            self.learning_rate = self.get_learning_rate()
 
     def _non_finite(self, value: float) -> None:
         bad = []
@@ -249,7 +280,7 @@ class Solver(RanksMixin):
         log.info(f"Iteration {self.iter} ({log.fmt(per_s)} iter/s, {log.fmt(lapse)}s/"
                  f"{self.param.display} iters), loss = {log.fmt(self.smoothed_loss)}")
         self._timer, self._iterations_last = now, self.iter
-        values = [self.net.blobs[o].detach() for o in self.net.outputs]
+        values = [self.net.blobs[o].detach().float() for o in self.net.outputs]   # amp: bf16
         if self.dist is not None:
             values = self.dist.mean(values)
         self._log_outputs(self.net, values, "Train")
@@ -291,12 +322,13 @@ class Solver(RanksMixin):
                 request = self.requested_action()
             if self.requested_early_exit:
                 break
-            with torch.no_grad():
+            with torch.no_grad(), self.fastpath.autocast():
                 outs = net.forward()
             self._forwards[1 + test_net_id] += 1
             if self.param.test_compute_loss and net.loss is not None:
                 loss += np.float32(float(net.loss))
-            flat = [np.asarray(t.detach().cpu(), np.float32).ravel() for t in outs.values()]
+            flat = [np.asarray(t.detach().float().cpu(), np.float32).ravel()
+                    for t in outs.values()]
             if scores is None:
                 scores = [f.copy() for f in flat]
             else:
