@@ -1,4 +1,4 @@
-"""A synthetic textured room rendered in the exact Microsoft 7-Scenes layout (nothing to download).
+"""A synthetic textured hall (a room scaled 4x) rendered in the exact Microsoft 7-Scenes layout (nothing to download).
 
 Frames: world frame is **z-up**, metres: the hall spans ``ROOM_MIN``..``ROOM_MAX`` (30 x 28 x 12 m)
 with the floor at z = 0.  The room model (walls, boxes, textures) is written in model units of
@@ -15,7 +15,9 @@ Scale.  The paper weighs metres and degrees alike (w1 = w2 = 1), which presumes 
 two errors are comparable, like Cambridge Landmarks.  In a 7.5 m room with +-1.4 m of camera
 motion the degree term outweighed position ~80-fold and the small Euler net learnt orientation
 only (0.65 m median of a 1.10 m baseline); the same images with every length times ``SCALE`` = 4
-gave 14 % and 18 % of the mean-pose baseline in position and orientation.
+gave about 15 % and 18 % of the mean-pose baseline in position and orientation (`make demo`,
+with the output scaling of caffe_models/README.md).  The price is an eye
+height of ~5 m (a gallery over the hall's floor): the images are those of the room.
 
 Poses.  A small CNN trained on a few separate trajectories did not beat the mean pose on a distinct
 test trajectory, so training views here cover the test region densely.  Training sequences are

@@ -8,8 +8,8 @@ from .. import log
 
 def register(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
-        "synth", help="render a synthetic textured room in the 7-Scenes layout",
-        description="Render a synthetic textured room as a 7-Scenes scene folder (TrainSplit.txt, "
+        "synth", help="render a synthetic textured hall in the 7-Scenes layout",
+        description="Render a synthetic textured hall as a 7-Scenes scene folder (TrainSplit.txt, "
                     "TestSplit.txt, seq-NN/frame-NNNNNN.{color.png,pose.txt}, scene.json). "
                     "World frame z-up (or --world y-down); camera x right, y down, z forward.")
     p.add_argument("--out", default="data/7scenes/synthetic", help="scene folder to create")
