@@ -52,3 +52,15 @@ def test_time_command_rejects_zero_iterations(tmp_path, capsys):
     model.write_text(NET)
     assert main(["time", "--model", str(model), "--iterations", "0"]) == 2
     assert "at least 1" in capsys.readouterr().err
+
+
+def test_time_command_with_fast_paths_and_without_compile(tmp_path, capsys, logbuf):
+    model = tmp_path / "net.prototxt"
+    model.write_text(NET)
+    assert main(["time", "--model", str(model), "--iterations", "2", "--channels-last",
+                 "--amp", "bf16"]) == 0
+    out = logbuf.getvalue()
+    assert "channels_last memory format" in out and "amp bf16 autocast" in out
+    assert "conv\tbackward:" in out and "Average Forward-Backward:" in out
+    assert main(["time", "--model", str(model), "--compile"]) == 2
+    assert "no per-layer times" in capsys.readouterr().err

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import log
+from .. import fastpath, log
 from ..errors import ConfigError
 from ..net import Net
 from ..devices import select_device
@@ -18,6 +18,7 @@ def register(sub):
     p.add_argument("--phase", default="TRAIN", choices=["TRAIN", "TEST"], help="net phase (TRAIN)")
     p.add_argument("--batch", type=int, help="override the batch size of Input blobs")
     p.add_argument("--gpu", help="GPU id to run on (default: CPU)")
+    fastpath.add_arguments(p)   # --compile is refused: per-layer times need the eager layers
     p.set_defaults(func=run, _parser=p)
 
 
@@ -26,8 +27,13 @@ def run(args) -> int:
         raise ConfigError("--iterations must be at least 1")
     from ..profile import benchmark
 
+    fast = fastpath.FastPath.from_args(args)
+    if fast.compile:
+        raise ConfigError("time: --compile fuses the layers, so there are no per-layer times to "
+                          "report; time a compiled net with bench/bench_train.py")
     device = select_device(args.gpu)
     net = Net(args.model, weights=args.weights, phase=args.phase).to(device)
+    fast.apply(net)
     rng = np.random.default_rng(0)
     inputs = {}
     for name in net.inputs:
@@ -37,7 +43,8 @@ def run(args) -> int:
         inputs[name] = rng.standard_normal(shape).astype(np.float32)
     log.info("*** Benchmark begins ***")
     log.info(f"Testing for {args.iterations} iterations.")
-    res = benchmark(net, args.iterations, inputs)
+    with fast.autocast():
+        res = benchmark(net, args.iterations, inputs)
     for i, ms in enumerate(res["per_iteration_ms"], 1):
         log.info(f"Iteration: {i} forward-backward time: {ms:.4g} ms.")
     log.info("Average time per layer: ")
