@@ -12,7 +12,6 @@ import sys
 import time
 from pathlib import Path
 
-import h5py
 import numpy as np
 import pytest
 import torch
@@ -23,6 +22,8 @@ from posenet_euler.caffe.io import read_caffemodel
 from posenet_euler.distributed import Env, env_from_os, worker_device
 from posenet_euler.errors import ConfigError
 from posenet_euler.net import Net
+
+from case_utils import write_hdf5_sources
 
 REPO = Path(__file__).resolve().parent.parent
 B = 2   # the per-rank batch
@@ -54,10 +55,7 @@ def make_case(folder: Path, extra: str, rows: int = 20, nan_row=None, shuffle=Tr
     label = rng.normal(size=(rows, 3)).astype(np.float32)
     if nan_row is not None:
         label[nan_row] = np.nan
-    for name, n in (("train", rows), ("test", 4)):
-        with h5py.File(folder / f"{name}.h5", "w") as f:
-            f["data"], f["label"] = data[:n], label[:n]
-        (folder / f"{name}_list.txt").write_text(f"{name}.h5\n")
+    write_hdf5_sources(folder, {"train": (data, label), "test": (data[:4], label[:4])})
     for batch in (B, 2 * B):
         (folder / f"net{batch}.prototxt").write_text(
             NET.replace("BATCH", str(batch)).replace("SHUFFLE", str(shuffle).lower()))

@@ -14,6 +14,8 @@ from posenet_euler.errors import NetError
 from posenet_euler.models import (loss_weights, replace_data_with_inputs, retarget_data,
                                   set_loss_weights)
 
+from case_utils import layer_geometry
+
 REPO = Path(__file__).resolve().parent.parent
 MODELS = REPO / "caffe_models"
 EULER_TV = MODELS / "posenet_euler" / "train_val.prototxt"
@@ -95,17 +97,6 @@ def _bvlc_trunk():
     return t, relus
 
 
-def _geometry(lp):
-    if lp.type == "Convolution":
-        c = lp.convolution_param
-        return (c.num_output, c.kernel_size[0], c.stride[0] if len(c.stride) else 1,
-                c.pad[0] if len(c.pad) else 0)
-    if lp.type == "Pooling":
-        p = lp.pooling_param
-        return (p.pool, p.kernel_size, p.stride, p.pad)
-    return ()
-
-
 @pytest.mark.parametrize("path", [EULER_TV, QUAT_TV, MODELS / "posenet_euler" / "deploy.prototxt"], ids=_rel)
 def test_trunk_is_bvlc_googlenet(path):
     ours = {lp.name: lp for lp in read_net_param(path).layer}
@@ -113,7 +104,7 @@ def test_trunk_is_bvlc_googlenet(path):
     for name, (typ, geo) in trunk.items():
         assert name in ours, f"bvlc_googlenet layer '{name}' missing"
         assert ours[name].type == typ, name
-        assert _geometry(ours[name]) == geo, name
+        assert layer_geometry(ours[name]) == geo, name
         if typ in ("Convolution", "Pooling", "LRN"):
             assert list(ours[name].top) == [name]
     # Every bvlc ReLU has a counterpart on the same blob (ours are named "<blob>_relu").

@@ -13,6 +13,8 @@ from posenet_euler.caffe.io import read_caffemodel, read_caffemodel_proto, read_
 from posenet_euler.errors import ModelFileError
 from posenet_euler.models import replace_data_with_inputs
 
+from case_utils import layer_geometry
+
 REPO = Path(__file__).resolve().parent.parent
 MODELS = REPO / "caffe_models"
 QUAT_TV = MODELS / "posenet_quaternion" / "train_val.prototxt"
@@ -27,17 +29,6 @@ def _load_converter():
 
 
 names = _load_converter()
-
-
-def _geometry(lp):
-    if lp.type == "Convolution":
-        c = lp.convolution_param
-        return (c.num_output, c.kernel_size[0], c.stride[0] if len(c.stride) else 1,
-                c.pad[0] if len(c.pad) else 0)
-    if lp.type == "Pooling":
-        p = lp.pooling_param
-        return (p.pool, p.kernel_size, p.stride, p.pad)
-    return ()
 
 
 def test_name_table_round_trips():
@@ -65,7 +56,7 @@ def test_name_table_aligns_posenet_with_ours():
         if a.type == "Data":
             continue
         assert (a.type, list(a.bottom), list(a.top)) == (b.type, list(b.bottom), list(b.top)), name
-        assert _geometry(a) == _geometry(b), name
+        assert layer_geometry(a) == layer_geometry(b), name
         if a.type == "InnerProduct":
             assert a.inner_product_param.num_output == b.inner_product_param.num_output, name
         if a.type == "Dropout":

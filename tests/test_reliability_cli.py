@@ -4,7 +4,6 @@ written (full disk) or is killed mid-write leaves the previous snapshot intact a
 from __future__ import annotations
 
 import errno
-import io
 import os
 import shutil
 import signal
@@ -16,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from posenet_euler import get_solver, log
+from posenet_euler import get_solver
 from posenet_euler.caffe import read_caffemodel, read_solverstate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -87,18 +86,12 @@ def test_every_command_fails_with_one_line_and_usage(tmp_path):
 
 # -- training: full disk and kill -9 during a snapshot --------------------------------------------
 @pytest.fixture
-def case(tmp_path, golden_dir, monkeypatch):
+def case(tmp_path, golden_dir, monkeypatch, logbuf):
     for name in ("sgd_step.solver.prototxt", "solver_net.prototxt", "solver_data.h5",
                  "solver_data_list.txt"):
         shutil.copy(Path(golden_dir) / "solvers" / name, tmp_path / name)
     monkeypatch.chdir(tmp_path)
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    buf = io.StringIO()
-    log.set_stream(buf)
-    yield tmp_path
-    log.set_stream(None)
-    torch.set_num_threads(n)
+    return tmp_path
 
 
 def _weights(s):

@@ -16,6 +16,8 @@ from posenet_euler.errors import SolverError
 from posenet_euler.solver import SOLVERS, SolverAction, learning_rate
 from posenet_euler.solver.signals import SignalHandler
 
+from case_utils import write_hdf5_sources
+
 NET = """name: "tiny"
 layer { name: "data" type: "HDF5Data" top: "data" top: "label" include { phase: TRAIN }
   hdf5_data_param { source: "train_list.txt" batch_size: BATCH } }
@@ -44,10 +46,7 @@ def make_case(folder: Path, solver_text: str, batch: int = 4, rows: int = 12, na
     label = rng.normal(size=(rows, 3)).astype(np.float32)
     if nan_row is not None:
         label[nan_row] = np.nan
-    for name, n in (("train", rows), ("test", 4)):
-        with h5py.File(folder / f"{name}.h5", "w") as f:
-            f["data"], f["label"] = data[:n], label[:n]
-        (folder / f"{name}_list.txt").write_text(f"{name}.h5\n")
+    write_hdf5_sources(folder, {"train": (data, label), "test": (data[:4], label[:4])})
     (folder / "net.prototxt").write_text(NET.replace("BATCH", str(batch)))
     path = folder / "solver.prototxt"
     path.write_text('net: "net.prototxt"\nrandom_seed: 3\nsnapshot_after_train: false\n'

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import h5py
 import numpy as np
 import pytest
 import torch
@@ -14,6 +13,8 @@ import torch
 from posenet_euler import cli, get_solver
 from posenet_euler.commands import train as train_cmd
 from posenet_euler.fastpath import FastPath, compile_available
+
+from case_utils import write_hdf5_sources
 
 # Convolution and pooling, so channels_last has 4-D weights and activations to change.
 NET = """name: "tiny_conv"
@@ -49,11 +50,9 @@ def quiet_one_thread(logbuf):
 def make_case(folder: Path, extra: str = "") -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(0)
-    for name, n in (("train", 12), ("test", 4)):
-        with h5py.File(folder / f"{name}.h5", "w") as f:
-            f["data"] = rng.normal(size=(n, 2, 6, 6)).astype(np.float32)
-            f["label"] = rng.normal(size=(n, 3)).astype(np.float32)
-        (folder / f"{name}_list.txt").write_text(f"{name}.h5\n")
+    write_hdf5_sources(folder, {name: (rng.normal(size=(n, 2, 6, 6)).astype(np.float32),
+                                       rng.normal(size=(n, 3)).astype(np.float32))
+                                for name, n in (("train", 12), ("test", 4))})
     (folder / "net.prototxt").write_text(NET)
     path = folder / "solver.prototxt"
     path.write_text(SOLVER + extra)

@@ -188,23 +188,8 @@ def decode_flag(force_color: bool = False, force_gray: bool = False) -> int:
 def datum_to_array(d: caffe_pb2.Datum, where: str, flag: int = _DECODE_NATIVE) -> np.ndarray:
     """The image of a Datum as (C, H, W): uint8 for raw or encoded bytes (a read-only view into the
     Datum for raw ones), float32 when the pixels are in float_data (Caffe's has_uint8 == false)."""
-    if d.encoded:
-        img = cv2.imdecode(np.frombuffer(d.data, np.uint8), flag)
-        if img is None:
-            raise DataError(f"{where}: encoded Datum does not decode as an image")
-        return img[None] if img.ndim == 2 else img.transpose(2, 0, 1)
-    c, h, w = d.channels, d.height, d.width
-    n = c * h * w
-    if n <= 0:
-        raise DataError(f"{where}: raw Datum has shape {c}x{h}x{w}")
-    if len(d.data):
-        if len(d.data) != n:
-            raise DataError(f"{where}: raw Datum says {c}x{h}x{w} = {n} bytes but holds "
-                            f"{len(d.data)}")
-        return np.frombuffer(d.data, np.uint8).reshape(c, h, w)
-    if len(d.float_data) == n:
-        return np.asarray(d.float_data, dtype=np.float32).reshape(c, h, w)
-    raise DataError(f"{where}: raw Datum {c}x{h}x{w} has no pixel data")
+    return view_to_array(DatumView(d.channels, d.height, d.width, d.data, d.label, d.float_data,
+                                   d.encoded), where, flag)
 
 
 def has_pixel_bytes(d: caffe_pb2.Datum) -> bool:
