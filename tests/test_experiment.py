@@ -53,6 +53,21 @@ def test_run_passes_fast_paths_to_train(tiny):
     assert "Fast paths: none" in plain and "channels_last" not in plain
 
 
+def _logged_losses(log_text):
+    """(iteration, loss) of Caffe's display lines, in order."""
+    import re
+    return [(int(i), float(v)) for i, v in
+            re.findall(r"\] Iteration (\d+)(?: \([^)]*\))?, loss = ([-+0-9.eE]+)", log_text)]
+
+
+@pytest.mark.parametrize("model", ["posenet_euler_small", "posenet_quaternion_small"])
+def test_a_few_solver_steps_lower_the_small_nets_loss(tiny, model):
+    folder = _small(tiny, model, "--iterations", "40", "--tag", "steps")
+    losses = _logged_losses((folder / "train.log").read_text())
+    assert losses[0][0] == 0 and losses[-1][0] == 40, losses
+    assert losses[-1][1] < 0.5 * losses[0][1], losses
+
+
 def test_quaternion_run_with_beta(tiny):
     folder = _small(tiny, "posenet_quaternion_small", "--beta", "10", "--tag", "b10")
     net = (folder / "train_val.prototxt").read_text()

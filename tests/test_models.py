@@ -6,6 +6,7 @@ from pathlib import Path
 import h5py
 import pytest
 import torch
+from google.protobuf import text_format
 
 from posenet_euler import Net
 from posenet_euler.caffe import caffe_pb2
@@ -114,6 +115,52 @@ def test_trunk_is_bvlc_googlenet(path):
     # Weighted trunk layers are exactly bvlc's: --weights bvlc_googlenet.caffemodel fills all.
     our_trunk_convs = {n for n, lp in ours.items() if lp.type == "Convolution" and not n.startswith("cls")}
     assert our_trunk_convs == {n for n, (t, _) in trunk.items() if t == "Convolution"}
+
+
+def _googlenet_named(ours) -> caffe_pb2.NetParameter:
+    """A bvlc_googlenet-like net: our trunk under bvlc's layer names (its ReLUs included), and
+    GoogLeNet's own classifier layers instead of the pose heads."""
+    trunk, relus = _bvlc_trunk()
+    relu_name = {blob + "_relu": bvlc for bvlc, blob in relus.items()}
+    g = caffe_pb2.NetParameter(name="GoogleNet")
+    for lp in ours.layer:
+        if lp.type == "Input" or lp.name in trunk or lp.name in relu_name:
+            g.layer.add().CopyFrom(lp)
+            g.layer[-1].name = relu_name.get(lp.name, lp.name)
+    text_format.Merge("""
+      layer { name: "loss1/ave_pool" type: "Pooling" bottom: "inception_4a/output" top: "loss1/ave_pool"
+              pooling_param { pool: AVE kernel_size: 5 stride: 3 } }
+      layer { name: "loss1/conv" type: "Convolution" bottom: "loss1/ave_pool" top: "loss1/conv"
+              convolution_param { num_output: 128 kernel_size: 1 weight_filler { type: "xavier" } } }
+      layer { name: "pool5/7x7_s1" type: "Pooling" bottom: "inception_5b/output" top: "pool5/7x7_s1"
+              pooling_param { pool: AVE kernel_size: 7 stride: 1 } }
+      layer { name: "loss3/classifier" type: "InnerProduct" bottom: "pool5/7x7_s1"
+              top: "loss3/classifier" inner_product_param { num_output: 1000
+                                                            weight_filler { type: "xavier" } } }
+    """, g)
+    return g
+
+
+def test_a_googlenet_caffemodel_fills_exactly_the_trunk(tmp_path):
+    ours_param = replace_data_with_inputs(read_net_param(EULER_TV))
+    gnet_param = _googlenet_named(ours_param)
+    gnet = Net(gnet_param, phase="TRAIN", seed=5)
+    path = tmp_path / "bvlc_googlenet.caffemodel"
+    gnet.save(path)
+    ours = Net(ours_param, phase="TRAIN", seed=0)
+    before = {n: [b.detach().clone() for b in l.blobs] for n, l in ours.layer_dict.items()}
+    report = ours.copy_from(path)
+    trunk, _ = _bvlc_trunk()
+    convs = [lp.name for lp in ours_param.layer if lp.name in trunk and lp.type == "Convolution"]
+    assert len(convs) == 57 and report["loaded"] == convs
+    assert report["skipped"] == [lp.name for lp in gnet_param.layer
+                                 if lp.name not in ours.layer_dict]
+    assert {"loss1/conv", "loss3/classifier", "conv1/relu_7x7"} <= set(report["skipped"])
+    heads = [n for n, l in ours.layer_dict.items() if len(l.blobs) and n not in trunk]
+    assert report["missing"] == heads and all(n.startswith("cls") for n in heads)
+    for n, layer in ours.layer_dict.items():
+        want = gnet.layer_dict[n].blobs if n in convs else before[n]
+        assert all(torch.equal(a, b) for a, b in zip(layer.blobs, want)), n
 
 
 def _golden_net(golden_dir, case):
