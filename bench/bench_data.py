@@ -41,46 +41,27 @@ def _raw_read_rate(path: Path, min_seconds: float = 1.0) -> tuple[float, float]:
             return n / dt, 1e6 * (time.process_time() - c0) / n
 
 
-def _float_floor_rate(path: Path, crop: int, batch: int, min_seconds: float = 1.0) -> float:
-    """Images/s of the least any host-side Data layer must do per image: write its float32 crop
-    (uint8 -> float32 cast-copy, no mean, no decode) into a batch buffer.  Bounds the Data layer
-    from above on this machine; the raw read writes a quarter of these bytes."""
-    env = open_env(path)
-    imgs = []
-    with env.begin() as txn:
-        for _, buf in txn.cursor():
-            d = caffe_pb2.Datum()
-            d.ParseFromString(buf)
-            imgs.append(np.frombuffer(d.data, np.uint8).reshape(d.channels, d.height, d.width))
-            if len(imgs) == batch:
-                break
-    ho, wo = (d.height - crop) // 2, (d.width - crop) // 2
-    srcs = [im[:, ho:ho + crop, wo:wo + crop] for im in imgs]   # distinct records: no cache reuse
-    out = np.empty((batch, d.channels, crop, crop), np.float32)
-    n, t0 = 0, time.perf_counter()
-    while True:
-        for i, src in enumerate(srcs):
-            out[i] = src
-        n += len(srcs)
-        dt = time.perf_counter() - t0
-        if dt >= min_seconds:
-            return n / dt
-
-
-def _data_layer_rate(out: Path, batch: int, crop: int, iters: int, step_seconds: float,
-                     seed: int = 0, threads: int | None = None) -> dict:
+def _data_net(out: Path, batch: int, crop: int, seed: int, threads: int | None,
+              compiled: bool = True):
     from posenet_euler import Net
     from posenet_euler.layers.data import DataLayer
 
     DataLayer.PREFETCH_WORKERS = threads
-
     proto = (f'name: "bench" layer {{ name: "data" type: "Data" top: "data" top: "label" '
              f'include {{ phase: TRAIN }} transform_param {{ crop_size: {crop} mirror: false '
              f'mean_file: "{out / "mean.binaryproto"}" }} data_param {{ source: '
              f'"{out / "train_lmdb"}" batch_size: {batch} backend: LMDB }} }}')
     net = Net(proto, phase="TRAIN", seed=seed)
     layer = net.layer_dict["data"]
-    for _ in range(2):                      # threads up, queue full
+    layer.transformer.use_compiled = compiled
+    return net, layer
+
+
+def _data_layer_rate(net, layer, iters: int, step_seconds: float) -> dict:
+    """Steady-state images/s of ``net.forward()``: the prefetch threads are started and the
+    batches they queued while idle are drained before the clock starts, and stopped after it,
+    so they never run beside another measurement."""
+    for _ in range(layer.prefetch_depth + 1):
         net.forward()
     w0 = layer.wait_seconds
     t0, c0 = time.perf_counter(), time.process_time()
@@ -91,13 +72,22 @@ def _data_layer_rate(out: Path, batch: int, crop: int, iters: int, step_seconds:
     dt = time.perf_counter() - t0
     cpu = time.process_time() - c0
     wait = layer.wait_seconds - w0
-    layer.close()
+    layer.close(wait=True)
+    batch = layer.batch_size
     return {"images_per_s": iters * batch / dt, "wait_per_iter_ms": 1e3 * wait / iters,
             "cpu_us_per_image": 1e6 * cpu / (iters * batch)}
 
 
+def _median(xs) -> float:
+    return float(np.median(np.asarray(xs, float)))
+
+
 def run(images: int = 256, workers: int = 2, batch: int = 64, crop: int = 224, iters: int = 30,
-        step_ms: float = 50.0, root: str | None = None, threads: int | None = None) -> dict:
+        step_ms: float = 50.0, root: str | None = None, threads: int | None = None,
+        rounds: int = 5) -> dict:
+    """``rounds`` alternations of raw read / Data layer / NumPy-reference Data layer: this
+    machine's memory bandwidth swings 2x from minute to minute, so each ratio compares
+    neighbours, and the medians are reported."""
     tmp = tempfile.TemporaryDirectory(dir=root)
     base = Path(tmp.name)
     try:
@@ -112,11 +102,20 @@ def run(images: int = 256, workers: int = 2, batch: int = 64, crop: int = 224, i
         cpu_ms = manifest["build"]["decode_cpu_ms_per_frame"]
         write_s = manifest["build"]["seconds"]    # decode, resize, Datums, LMDB, mean: per frame
         n_frames = images + 8
-        raw, raw_cpu = _raw_read_rate(out / "train_lmdb")
-        floor = _float_floor_rate(out / "train_lmdb", crop, batch)
-        free = _data_layer_rate(out, batch, crop, iters, 0.0, threads=threads)
-        busy = _data_layer_rate(out, batch, crop, max(10, iters // 3), step_ms / 1e3,
-                                threads=threads)
+
+        from posenet_euler.data import kernels
+        net, layer = _data_net(out, batch, crop, 0, threads)
+        ref_net, ref_layer = _data_net(out, batch, crop, 0, threads, compiled=False)
+        raws, raw_cpus, lays, refs = [], [], [], []
+        for _ in range(max(1, rounds)):
+            raw, raw_cpu = _raw_read_rate(out / "train_lmdb", min_seconds=0.5)
+            raws.append(raw)
+            raw_cpus.append(raw_cpu)
+            lays.append(_data_layer_rate(net, layer, iters, 0.0))
+            refs.append(_data_layer_rate(ref_net, ref_layer, max(5, iters // 3), 0.0))
+        busy = _data_layer_rate(net, layer, max(10, iters // 3), step_ms / 1e3)
+        rate = [d["images_per_s"] for d in lays]
+        ref = [d["images_per_s"] for d in refs]
         return {
             "cpu_count": os.cpu_count(),
             "build_workers": workers,
@@ -130,14 +129,23 @@ def run(images: int = 256, workers: int = 2, batch: int = 64, crop: int = 224, i
             "lmdb_build_decode_cpu_ms_per_image": cpu_ms,
             # what `workers` uncontended cores would reach (the main process only writes)
             "lmdb_build_images_per_s_cpu_bound": round(workers * 1e3 / cpu_ms, 1),
-            "raw_cursor_read_images_per_s": round(raw, 1),
-            "raw_cursor_read_cpu_us_per_image": round(raw_cpu, 1),
-            "data_layer_images_per_s": round(free["images_per_s"], 1),
-            "data_layer_cpu_us_per_image": round(free["cpu_us_per_image"], 1),
-            "data_layer_vs_raw_read": round(free["images_per_s"] / raw, 3),
-            "float32_crop_write_floor_images_per_s": round(floor, 1),
-            "float32_floor_vs_raw_read": round(floor / raw, 3),
-            "data_wait_per_iter_ms_no_compute": round(free["wait_per_iter_ms"], 2),
+            "rounds": len(raws),
+            "raw_cursor_read_images_per_s": round(_median(raws), 1),
+            "raw_cursor_read_range": [round(min(raws)), round(max(raws))],
+            "raw_cursor_read_cpu_us_per_image": round(_median(raw_cpus), 1),
+            "data_layer_images_per_s": round(_median(rate), 1),
+            "data_layer_range": [round(min(rate)), round(max(rate))],
+            "data_layer_cpu_us_per_image": round(_median([d["cpu_us_per_image"] for d in lays]), 1),
+            "data_layer_vs_raw_read": round(_median([a / b for a, b in zip(rate, raws)]), 3),
+            "data_layer_vs_raw_read_range": [round(min(a / b for a, b in zip(rate, raws)), 3),
+                                             round(max(a / b for a, b in zip(rate, raws)), 3)],
+            "data_layer_kernel": ("numba, streaming stores" if kernels.compiled()
+                                  and kernels.can_stream(kernels.aligned_empty((3, 8, 8)))
+                                  else f"numpy ({kernels.unavailable_reason() or 'no x86-64'})"),
+            "data_layer_numpy_reference_images_per_s": round(_median(ref), 1),
+            "data_layer_vs_numpy_reference": round(_median([a / b for a, b in zip(rate, ref)]), 2),
+            "data_wait_per_iter_ms_no_compute": round(_median([d["wait_per_iter_ms"]
+                                                               for d in lays]), 2),
             f"data_wait_per_iter_ms_with_{step_ms:g}ms_step": round(busy["wait_per_iter_ms"], 2),
             "batch": batch, "crop": crop, "image_size": "455x256",
             "prefetch_threads": threads or "default",
@@ -154,9 +162,11 @@ def main(argv=None) -> int:
     p.add_argument("--iters", type=int, default=30)
     p.add_argument("--step-ms", type=float, default=50.0)
     p.add_argument("--threads", type=int, default=None, help="Data layer prefetch threads")
+    p.add_argument("--rounds", type=int, default=5, help="raw read / Data layer alternations")
     p.add_argument("--json", help="also write the figures to this file")
     a = p.parse_args(argv)
-    figs = run(a.images, a.workers, a.batch, iters=a.iters, step_ms=a.step_ms, threads=a.threads)
+    figs = run(a.images, a.workers, a.batch, iters=a.iters, step_ms=a.step_ms, threads=a.threads,
+               rounds=a.rounds)
     text = json.dumps(figs, indent=2)
     print(text)
     if a.json:

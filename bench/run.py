@@ -41,7 +41,8 @@ HANDWRITTEN_REFERENCE = {
     "source": "measured by the project on this machine type (earlier, outside this benchmark)",
 }
 GOALS = {"cpu_images_per_s": 6.0, "cpu_vs_caffe": 1.5, "ours_vs_handwritten": 0.97,
-         "gpu_h100_amp_images_per_s": 4000.0}
+         "gpu_h100_amp_images_per_s": 4000.0, "lmdb_build_images_per_s": 150.0,
+         "data_layer_images_per_s": 1000.0, "data_layer_vs_raw_read": 0.5}
 
 
 def _cpu_model() -> str:
@@ -184,6 +185,11 @@ def summary(res: dict) -> dict:
                               "losses_max_rel_diff": _get(v, "vs_fp32", "losses_max_rel_diff")}
     if fast:
         out["fast_paths"] = fast
+    data = res.get("data", {})
+    if data.get("status") == "ok":
+        for key in ("lmdb_build_images_per_s", "data_layer_images_per_s", "data_layer_vs_raw_read"):
+            out[key] = data[key]
+            out[f"goal_{key}_met"] = data[key] >= GOALS[key]
     return out
 
 
@@ -254,7 +260,8 @@ def table(res: dict) -> str:
                     f" MiB, hand-written {t['handwritten']['peak_rss_mib']} MiB")
     data = res.get("data", {})
     if data.get("status") == "ok":
-        keys = [k for k in data if k.endswith("images_per_s") or k.startswith("data_wait")]
+        keys = [k for k in data if k.endswith("images_per_s") or k.startswith("data_wait")
+                or k == "data_layer_vs_raw_read"]
         rows.append("data: " + ", ".join(f"{k} {data[k]}" for k in keys))
     else:
         rows.append(f"data: {data.get('status', 'not run')}")

@@ -201,6 +201,7 @@ def iter_batches(lmdb, batch: int, shape_chw, mean: np.ndarray | None, mean_sour
     """(keys, images float32 (n, C, h, w), labels float64 (n, L)) in key order."""
     from .caffe import caffe_pb2
     from .data.lmdb_reader import LmdbReader, datum_to_array, has_pixel_bytes
+    from .data.kernels import aligned_empty
     from .data.transform import DataTransformer
     from .data.labels import label_size
 
@@ -231,7 +232,7 @@ def iter_batches(lmdb, batch: int, shape_chw, mean: np.ndarray | None, mean_sour
                     raise DataError(f"{where}: image is {'x'.join(map(str, img.shape))} (CxHxW) "
                                     f"but the net takes {c}x{h}x{w} crops")
                 checked.add(img.shape)
-            out = np.empty((c, h, w), np.float32)
+            out = aligned_empty((c, h, w))          # the transform's fast path needs it
             # Caffe's TEST crop: integer-division centre offsets, the mean cut at the same place.
             tf.transform_into(out, img, False, (img.shape[1] - h) // 2, (img.shape[2] - w) // 2)
             keys.append(key.decode("ascii", "replace"))

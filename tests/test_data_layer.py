@@ -1,6 +1,9 @@
 """The Data layer against Caffe's golden outputs, and its transform / prefetch / sharding rules."""
 from __future__ import annotations
 
+import os
+import time
+
 import cv2
 import h5py
 import lmdb
@@ -10,8 +13,10 @@ import pytest
 from posenet_euler import Net
 from posenet_euler.caffe import caffe_pb2
 from posenet_euler.data.lmdb_writer import write_mean
+from posenet_euler.data.transform import DataTransformer
 from posenet_euler.errors import NetError
-from posenet_euler.layers.data import DataLayer
+from posenet_euler.data.prefetch import Prefetcher
+from posenet_euler.layers.data import DataLayer, default_workers
 
 CASES = ("encoded_crop", "posenet_style_crop_meanfile", "raw_crop_meanfile_scale", "raw_meanvalue")
 
@@ -42,10 +47,12 @@ def golden_cases(golden_dir):
                for k in f}
 
 
+@pytest.mark.parametrize("kernel", ["compiled", "numpy"])
 @pytest.mark.parametrize("prefetch", [None, 0])
 @pytest.mark.parametrize("case", CASES)
-def test_golden_data_layer(golden_dir, golden_cases, monkeypatch, case, prefetch):
+def test_golden_data_layer(golden_dir, golden_cases, monkeypatch, case, prefetch, kernel):
     text, fwds = golden_cases[case]
+    monkeypatch.setattr(DataTransformer, "use_compiled", kernel == "compiled")
     if prefetch is not None:
         text = text.replace("backend: LMDB", f"backend: LMDB prefetch: {prefetch}")
     # The golden run is stock Caffe, whose label is datum.label even where float_data is set.
@@ -285,3 +292,27 @@ def test_skip_batches_resumes_exactly(small):
         np.testing.assert_array_equal(net.forward()["data"].numpy(), want[4])
         layer.close()                      # restarts where it stopped
         np.testing.assert_array_equal(net.forward()["data"].numpy(), want[5])
+
+
+def test_default_workers_share_the_cores_between_local_ranks(monkeypatch):
+    monkeypatch.setattr(os, "cpu_count", lambda: 8)
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    assert default_workers() == 8
+    for local, want in (("2", 4), ("3", 2), ("16", 1), ("not a number", 8)):
+        monkeypatch.setenv("LOCAL_WORLD_SIZE", local)
+        assert default_workers() == want, local
+
+
+def test_prefetcher_close_wait_lets_running_batches_finish():
+    started, finished = [], []
+
+    def make(b):
+        started.append(b)
+        time.sleep(0.05)
+        finished.append(b)
+        return b
+
+    pf = Prefetcher(make, depth=4, workers=2)
+    assert pf.get() == 0
+    pf.close(wait=True)
+    assert len(started) >= 2 and sorted(finished) == sorted(started)

@@ -360,3 +360,37 @@ def test_mean_matches_compute_image_mean(tmp_path, golden, lmdb_name, mean_name)
     np.testing.assert_array_equal(ours, read_binaryproto(want))
     lmdb_writer.write_mean(tmp_path / "m.binaryproto", ours)
     assert (tmp_path / "m.binaryproto").read_bytes() == want.read_bytes()   # byte for byte
+
+
+def _packed_floats(values) -> bytes:
+    body = np.asarray(values, "<f4").tobytes()
+    return bytes([6 << 3 | 2, len(body)]) + body           # field 6, length-delimited (packed)
+
+
+@pytest.mark.parametrize("c,h,w,label,floats,encoded", [
+    (3, 4, 5, 0, [], False),
+    (3, 256, 455, 7, [0.5, -1.25, 3.0, 1.0, 0.0, 0.0, 0.0], False),   # 2-byte varints
+    (1, 300, 70000 // 300, -5, [1.5], False),                          # 10-byte negative label
+    (0, 0, 0, 129, [2.0, 4.0], True),
+])
+def test_view_datum_reads_what_protobuf_reads(c, h, w, label, floats, encoded):
+    from posenet_euler.data.lmdb_reader import view_datum
+    d = caffe_pb2.Datum(channels=c, height=h, width=w, label=label, encoded=encoded)
+    d.data = bytes(np.random.default_rng(0).integers(0, 256, max(1, c * h * w), np.uint8))
+    d.float_data.extend(floats)
+    for buf in (d.SerializeToString(),
+                caffe_pb2.Datum(channels=c, height=h, width=w, label=label, encoded=encoded,
+                                data=d.data).SerializeToString() + _packed_floats(floats)):
+        ref = caffe_pb2.Datum.FromString(buf)
+        v = view_datum(buf, "db key 0000000001")
+        assert (v.channels, v.height, v.width, v.label, v.encoded) == (
+            ref.channels, ref.height, ref.width, ref.label, ref.encoded)
+        assert bytes(v.data) == ref.data
+        np.testing.assert_array_equal(np.float32(v.float_data), np.float32(list(ref.float_data)))
+
+
+@pytest.mark.parametrize("buf", [b"\x08", b"\x08\xff\xff", b"\x22\x05ab", b"\x0f", b"\x35\x00"])
+def test_view_datum_errors_name_where(buf):
+    from posenet_euler.data.lmdb_reader import view_datum
+    with pytest.raises(DataError, match=r"^db key 0000000009: value is not a Caffe Datum"):
+        view_datum(buf, "db key 0000000009")

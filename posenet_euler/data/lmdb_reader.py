@@ -87,7 +87,7 @@ class DatumView(NamedTuple):
     encoded: bool
 
 
-def _varint(b, i: int, n: int, where: str) -> tuple[int, int]:
+def _varint(b, i: int, n: int, where) -> tuple[int, int]:
     result = shift = 0
     while i < n:
         x = b[i]
@@ -101,7 +101,7 @@ def _varint(b, i: int, n: int, where: str) -> tuple[int, int]:
     raise DataError(f"{where}: value is not a Caffe Datum (bad varint)")
 
 
-def view_datum(buf, where: str) -> DatumView:
+def view_datum(buf, where: "str | Where") -> DatumView:
     """Parse Datum's wire format without copying ``data`` (the Data layer's hot path: a 455x256
     image is 350 KB that protobuf would copy out of the LMDB map, then numpy would view)."""
     b = memoryview(buf)
@@ -114,10 +114,18 @@ def view_datum(buf, where: str) -> DatumView:
     data = None
     floats: list = []
     while i < n:
-        key, i = _varint(b, i, n, where)
+        key = b[i]                   # one-byte varints (every tag here, most values) inline
+        if key < 0x80:
+            i += 1
+        else:
+            key, i = _varint(b, i, n, where)
         field, wt = key >> 3, key & 7
         if wt == 0:
-            v, i = _varint(b, i, n, where)
+            if i < n and b[i] < 0x80:
+                v = b[i]
+                i += 1
+            else:
+                v, i = _varint(b, i, n, where)
             if field == 1:
                 c = v
             elif field == 2:
@@ -152,7 +160,8 @@ def view_datum(buf, where: str) -> DatumView:
     return DatumView(c, h, w, data, label, floats, enc)
 
 
-def view_to_array(v: DatumView, where: str, flag: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+def view_to_array(v: DatumView, where: "str | Where", flag: int = cv2.IMREAD_UNCHANGED
+                  ) -> np.ndarray:
     """The image of a :class:`DatumView` as (C, H, W); raw pixels stay a view of the buffer."""
     if v.encoded:
         if v.data is None:
@@ -197,6 +206,16 @@ def has_pixel_bytes(d: caffe_pb2.Datum) -> bool:
     return bool(d.encoded or len(d.data))
 
 
+class Where:
+    __slots__ = ("reader", "key")
+
+    def __init__(self, reader: "LmdbReader", key: bytes):
+        self.reader, self.key = reader, key
+
+    def __str__(self) -> str:
+        return self.reader.where(self.key)
+
+
 class LmdbReader:
     """Keys in cursor (sorted) order, random access by index, Datums or arrays."""
 
@@ -211,6 +230,10 @@ class LmdbReader:
 
     def where(self, key: bytes) -> str:
         return f"{self.path} key {key.decode('ascii', 'replace')}"
+
+    def lazy_where(self, key: bytes) -> "Where":
+        """:meth:`where` formatted only if an error message needs it (the hot path's records)."""
+        return Where(self, key)
 
     def datum(self, i: int, txn=None) -> caffe_pb2.Datum:
         key = self.keys[i]

@@ -16,6 +16,8 @@ from typing import Callable
 
 import numpy as np
 
+from .kernels import aligned_empty
+
 
 class Prefetcher:
     """``get()`` returns ``make_batch(0)``, ``make_batch(1)``, ... with up to ``depth`` batches being
@@ -55,17 +57,18 @@ class Prefetcher:
         self.batches += 1
         return batch
 
-    def close(self) -> None:
+    def close(self, wait: bool = False) -> None:
+        """Cancel the batches not started; ``wait`` also waits for the ones being built."""
         if self._pool is not None:
             for f in self._pending:
                 f.cancel()
             self._pending.clear()
-            _shutdown(self._pool)
+            _shutdown(self._pool, wait)
             self._pool = None
 
 
-def _shutdown(pool: ThreadPoolExecutor) -> None:
-    pool.shutdown(wait=False, cancel_futures=True)
+def _shutdown(pool: ThreadPoolExecutor, wait: bool = False) -> None:
+    pool.shutdown(wait=wait, cancel_futures=True)
 
 
 class BufferPool:
@@ -93,7 +96,7 @@ class BufferPool:
                         and self._arrays[i].dtype == dtype):
                     arr = self._arrays[i]
                     return arr
-            arr = np.empty(shape, dtype)
+            arr = aligned_empty(shape, dtype)     # the transform's streaming stores need it
             self.allocated += 1
             if len(self._arrays) < self.limit:
                 self._arrays.append(arr)

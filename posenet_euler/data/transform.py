@@ -3,13 +3,15 @@
 For every item: mirror = mirror && Rand(2); crop offsets Rand(H - crop + 1) / Rand(W - crop + 1) in
 TRAIN, (H - crop) / 2 and (W - crop) / 2 (integer division) in TEST; then
 ``out = (pixel - mean) * scale`` in float32, the mean file read at the same (unmirrored) crop offset
-of the full-size mean image, or one mean value per channel.
+of the full-size mean image, or one mean value per channel. The per-item loop is
+:func:`posenet_euler.data.kernels.crop_into` (one pass, GIL released).
 """
 from __future__ import annotations
 
 import numpy as np
 
 from ..errors import DataError
+from . import kernels
 
 
 def _fmt(shape) -> str:
@@ -18,6 +20,8 @@ def _fmt(shape) -> str:
 
 class DataTransformer:
     """``param`` is a TransformationParameter; ``mean`` the mean file's array (or None)."""
+
+    use_compiled = True   # False: the NumPy reference loop (same bits, ~2x slower)
 
     def __init__(self, param, phase: str, mean: np.ndarray | None = None,
                  mean_source: str | None = None):
@@ -72,41 +76,40 @@ class DataTransformer:
         return (c, self.crop, self.crop) if self.crop else (c, h, w)
 
     def offsets(self, n: int, shape, rng: np.random.Generator | None):
-        """(mirror flags, h offsets, w offsets) for ``n`` items, in Caffe's draw order."""
+        """(mirror flags, h offsets, w offsets) for ``n`` items: mirror = Rand(2), offsets
+        Rand(H - crop + 1) / Rand(W - crop + 1) in TRAIN, drawn as three vectors (the
+        generator is ours, not Caffe's, so only the distributions are Caffe's); centre in TEST."""
         _, h, w = shape
         mir = np.zeros(n, bool)
         ho = np.zeros(n, np.int64)
         wo = np.zeros(n, np.int64)
-        for i in range(n):
-            if self.mirror:
-                mir[i] = bool(rng.integers(2))
-            if self.crop:
-                if self.phase == "TRAIN":
-                    ho[i] = rng.integers(h - self.crop + 1)
-                    wo[i] = rng.integers(w - self.crop + 1)
-                else:
-                    ho[i] = (h - self.crop) // 2
-                    wo[i] = (w - self.crop) // 2
+        if self.mirror:
+            mir = rng.integers(2, size=n).astype(bool)
+        if self.crop:
+            if self.phase == "TRAIN":
+                ho = rng.integers(h - self.crop + 1, size=n)
+                wo = rng.integers(w - self.crop + 1, size=n)
+            else:
+                ho[:] = (h - self.crop) // 2
+                wo[:] = (w - self.crop) // 2
         return mir, ho, wo
 
     # -- the transform -------------------------------------------------------------------------
+    def _mean_args(self):
+        if self.mean is not None:
+            return self.mean, kernels.MEAN_IMAGE
+        if self._mv is not None:
+            return self._mv, kernels.MEAN_VALUES
+        return None, kernels.MEAN_NONE
+
     def transform_into(self, out: np.ndarray, img: np.ndarray, mirror: bool, h_off: int,
                        w_off: int) -> None:
-        """One item: ``out`` (C, h, w) float32 ← transformed ``img`` (C, H, W) uint8 or float32.
-
-        Cast-copy then subtract in place: two simple float32 loops run faster than one mixed
-        uint8 - float32 ufunc, and the result is the same float32 arithmetic as Caffe's.
-        """
-        _, h, w = out.shape
-        src = img[:, h_off:h_off + h, w_off:w_off + w]
-        if mirror:
-            src = src[:, :, ::-1]
-        out[...] = src
-        if self.mean is not None:
-            m = self.mean[:, h_off:h_off + h, w_off:w_off + w]
-            out -= m[:, :, ::-1] if mirror else m
-        elif self._mv is not None:
-            out -= self._mv
+        """One item: ``out`` (C, h, w) float32 ← transformed ``img`` (C, H, W) uint8 or float32,
+        in one pass (:mod:`~posenet_euler.data.kernels`); ``use_compiled = False`` runs the NumPy
+        reference instead."""
+        mean, mode = self._mean_args()
+        kernels.crop_into(out, img, mean, mode, h_off, w_off, mirror, self.scale,
+                          self.use_compiled)
 
     def transform_batch(self, images, rng: np.random.Generator | None = None,
                         out: np.ndarray | None = None) -> np.ndarray:
@@ -118,6 +121,4 @@ class DataTransformer:
         mir, ho, wo = self.offsets(n, shape, rng)
         for i, img in enumerate(images):
             self.transform_into(out[i], img, bool(mir[i]), int(ho[i]), int(wo[i]))
-        if self.scale != 1:
-            np.multiply(out, self.scale, out=out)
         return out

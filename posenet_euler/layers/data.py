@@ -72,8 +72,9 @@ class BatchSource:
                 buf = txn.get(key)
                 if buf is None:
                     raise DataError(f"{r.where(key)}: key vanished from the database")
-                v = view_datum(buf, r.where(key))
-                img = view_to_array(v, r.where(key), self.flag)
+                where = r.lazy_where(key)
+                v = view_datum(buf, where)
+                img = view_to_array(v, where, self.flag)
                 if images and img.shape != images[0].shape:
                     raise DataError(f"{r.where(key)}: image is {'x'.join(map(str, img.shape))} but "
                                     f"the batch started with {'x'.join(map(str, images[0].shape))}")
@@ -95,13 +96,24 @@ class BatchSource:
         return data, label
 
 
+def default_workers() -> int:
+    """This process's share of the cores (LOCAL_WORLD_SIZE ranks share a machine), at least 1;
+    the Prefetcher uses no more than its depth. The threads sleep while the queue is full, so in
+    CPU training they cost nothing beside the model; on a GPU host they are what feeds it."""
+    try:
+        local = max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+    except ValueError:
+        local = 1
+    return max(1, (os.cpu_count() or 1) // local)
+
+
 @register("Data")
 class DataLayer(Layer):
     NUM_BOTTOM = (0, 0)
     NUM_TOP = (1, 2)
     IS_DATA_SOURCE = True
     LABEL_FROM = "auto"          # "auto" (PoseNet's layer), "float_data" or "label" (stock Caffe)
-    PREFETCH_WORKERS: int | None = None   # threads preparing batches; None: half the cores, >= 1
+    PREFETCH_WORKERS: int | None = None   # threads preparing batches; None: default_workers()
 
     def setup(self, bottom_shapes):
         dp = self.param.data_param
@@ -190,7 +202,7 @@ class DataLayer(Layer):
 
     # -- running -------------------------------------------------------------------------------
     def _start(self) -> Prefetcher:
-        workers = self.PREFETCH_WORKERS or max(1, (os.cpu_count() or 2) // 2)
+        workers = self.PREFETCH_WORKERS or default_workers()
         self._prefetcher = Prefetcher(self.source, self.prefetch_depth, workers,
                                       start=self._start_index)
         return self._prefetcher
@@ -225,11 +237,12 @@ class DataLayer(Layer):
             return torch.from_numpy(data)
         return torch.from_numpy(data), torch.from_numpy(label)
 
-    def close(self) -> None:
-        """Stop the prefetch threads; a later forward() starts them again where this one was."""
+    def close(self, wait: bool = False) -> None:
+        """Stop the prefetch threads (``wait``: until their current batch is done); a later
+        forward() starts them again where this one was."""
         if self._prefetcher is not None:
             self._start_index = self._prefetcher.next_index
-            self._prefetcher.close()
+            self._prefetcher.close(wait)
             self._prefetcher = None
 
     def extra_repr(self) -> str:
