@@ -141,3 +141,24 @@ def test_without_numba_the_reference_runs_and_says_so(fresh_kernels, logbuf):
     img = np.full((1, 3, 9), 7, np.uint8)
     kernels.crop_into(out, img, np.array([2.0], np.float32), kernels.MEAN_VALUES, 0, 0, True, 1)
     assert (out == 5).all()
+
+
+@needs_compiled
+def test_no_writable_cache_still_compiles(fresh_kernels):
+    """numba refuses ``cache=True`` when neither the package folder nor its user cache is
+    writable (a read-only install): the loop is compiled uncached instead."""
+    import numba
+    real = numba.njit
+
+    def njit(*args, **kw):
+        if kw.get("cache"):
+            raise RuntimeError("cannot cache function 'crop_into': no locator available")
+        return real(*args, **kw)
+
+    fresh_kernels.delenv("POSENET_EULER_KERNEL", raising=False)
+    fresh_kernels.setattr(numba, "njit", njit)
+    assert kernels.compiled() is not None and kernels.unavailable_reason() == ""
+    out = kernels.aligned_empty((1, 1, 8))
+    kernels.crop_into(out, np.arange(8, dtype=np.uint8).reshape(1, 1, 8), None,
+                      kernels.MEAN_NONE, 0, 0, True, 1.0)
+    np.testing.assert_array_equal(out.ravel(), np.arange(8)[::-1])
