@@ -116,6 +116,7 @@ def run(images: int = 256, workers: int = 2, batch: int = 64, crop: int = 224, i
         busy = _data_layer_rate(net, layer, max(10, iters // 3), step_ms / 1e3)
         rate = [d["images_per_s"] for d in lays]
         ref = [d["images_per_s"] for d in refs]
+        vs_raw = [a / b for a, b in zip(rate, raws)]
         return {
             "cpu_count": os.cpu_count(),
             "build_workers": workers,
@@ -136,9 +137,8 @@ def run(images: int = 256, workers: int = 2, batch: int = 64, crop: int = 224, i
             "data_layer_images_per_s": round(_median(rate), 1),
             "data_layer_range": [round(min(rate)), round(max(rate))],
             "data_layer_cpu_us_per_image": round(_median([d["cpu_us_per_image"] for d in lays]), 1),
-            "data_layer_vs_raw_read": round(_median([a / b for a, b in zip(rate, raws)]), 3),
-            "data_layer_vs_raw_read_range": [round(min(a / b for a, b in zip(rate, raws)), 3),
-                                             round(max(a / b for a, b in zip(rate, raws)), 3)],
+            "data_layer_vs_raw_read": round(_median(vs_raw), 3),
+            "data_layer_vs_raw_read_range": [round(min(vs_raw), 3), round(max(vs_raw), 3)],
             "data_layer_kernel": ("numba, streaming stores" if kernels.compiled()
                                   and kernels.can_stream(kernels.aligned_empty((3, 8, 8)))
                                   else f"numpy ({kernels.unavailable_reason() or 'no x86-64'})"),
