@@ -55,14 +55,39 @@ def test_solver_prototxt_parses_and_names_an_existing_net(path):
     assert (REPO / s.net).is_file(), f"{_rel(path)}: net '{s.net}' does not exist (relative to the repo)"
 
 
-def test_paper_faithful_solvers():
+TRAJECTORY_FIELDS = ("type", "base_lr", "lr_policy", "gamma", "stepsize", "momentum", "weight_decay",
+                     "delta", "clip_gradients", "iter_size", "max_iter", "display", "snapshot")
+
+
+def _fields(s) -> dict:
+    return {f: getattr(s, f) for f in TRAJECTORY_FIELDS}
+
+
+def test_paper_solvers_are_posenets_released_adagrad_with_the_sgd_reading_beside():
+    """solver.prototxt of both paper nets: PoseNet's released solver (posenet_original/
+    solver_posenet.prototxt, legacy solver_type ADAGRAD) field for field, but paths and testing;
+    solver_sgd.prototxt keeps the SGD reading; solver_sgd_clip.prototxt is it plus clip_gradients."""
+    posenet = read_solver_param(MODELS / "posenet_original" / "solver_posenet.prototxt")
+    assert (posenet.type, posenet.base_lr, posenet.lr_policy, posenet.gamma, posenet.weight_decay,
+            posenet.max_iter, posenet.display, posenet.snapshot) == \
+        ("AdaGrad", pytest.approx(1e-3), "step", 1.0, 0.5, 30000, 20, 2500)
     for d in ("posenet_euler", "posenet_quaternion"):
         s = read_solver_param(MODELS / d / "solver.prototxt")
-        assert (s.type, s.base_lr, s.momentum, s.lr_policy) == ("SGD", pytest.approx(1e-3), pytest.approx(0.9), "fixed")
+        assert _fields(s) == _fields(posenet), d
+        assert not s.test_initialization and s.test_interval == 1000
+        sgd = read_solver_param(MODELS / d / "solver_sgd.prototxt")
+        assert (sgd.type, sgd.base_lr, sgd.momentum, sgd.lr_policy, sgd.clip_gradients) == \
+            ("SGD", pytest.approx(1e-3), pytest.approx(0.9), "fixed", -1)
+        clip = read_solver_param(MODELS / d / "solver_sgd_clip.prototxt")
+        assert clip.clip_gradients == 100
+        clip.clip_gradients = -1
+        assert _fields(clip) == _fields(sgd)
+        for solver in (s, sgd, clip):
+            assert solver.net == f"caffe_models/{d}/train_val.prototxt"
+        assert len({s.snapshot_prefix, sgd.snapshot_prefix, clip.snapshot_prefix}) == 3
         tv = read_net_param(MODELS / d / "train_val.prototxt")
         train = [l for l in tv.layer if l.type == "Data" and l.include[0].phase == caffe_pb2.TRAIN]
         assert train[0].data_param.batch_size == 64 and train[0].transform_param.crop_size == 224
-    assert read_solver_param(MODELS / "posenet_original" / "solver_posenet.prototxt").type == "AdaGrad"
 
 
 # -- the GoogLeNet trunk ----------------------------------------------------------------------------
