@@ -102,7 +102,7 @@ def train_curve(param, iterations: int) -> dict:
             outputs.setdefault(n, []).append(float(solver.net.blobs[n].detach()))
     return {"settings": settings(param), "losses": losses, "outputs": outputs,
             "seconds_per_iteration": float(np.median(seconds)) if seconds else None,
-            "diverged_at": diverged, "max_loss": max(losses)}
+            "diverged_at": diverged, "max_loss": max(v for v in losses if math.isfinite(v))}
 
 
 def run_readings(args, out: dict, save) -> None:
@@ -182,20 +182,18 @@ def markdown(doc: dict) -> str:
     c = doc.get("config", {})
     lines = [f"# Solver readings (experiments/solver_readings.py, {c.get('date', '?')})", "",
              f"Random init, scene `{c.get('scene')}` (455x256 LMDB, 224 crops), TRAIN batch "
-             f"{c.get('batch')}, {c.get('iterations')} iterations, seed {c.get('seed')}, "
+             f"{c.get('batch')}, {c.get('iterations')} iterations, random_seed "
+             f"{'as in each solver file (0)' if c.get('seed') is None else c['seed']}, "
              f"{c.get('threads')} torch threads, {c.get('cpu')}. Loss = the net's total "
              "(Σ loss_weight · loss) before the update of that iteration; 'diverged at' = the "
              "first iteration whose loss is not finite (the solver stops there).", "",
              "| net | solver | " + " | ".join(f"loss @{i}" for i in CHECKPOINTS)
-             + " | mean of the last 20 | max | diverged at | s/iter |",
+             + " | mean of the last 20 | max (finite) | diverged at | s/iter |",
              "|---|---|" + "---|" * (len(CHECKPOINTS) + 4)]
     for key, r in doc.get("readings", {}).items():
         model, solver = key.split("/")
         tail = r["losses"][-20:] if r["diverged_at"] is None else []
-        s = r["settings"]
-        what = f"`{solver}` ({s['type']}" + (f", clip {s['clip_gradients']:g}"
-                                              if s["clip_gradients"] > 0 else "") + ")"
-        lines.append(f"| {model} | {what} | " + " | ".join(fmt(at(r, i)) for i in CHECKPOINTS)
+        lines.append(f"| {model} | {label(key, r)} | " + " | ".join(fmt(at(r, i)) for i in CHECKPOINTS)
                      + f" | {fmt(float(np.mean(tail)) if tail else None)} | {fmt(r['max_loss'])} | "
                      f"{'—' if r['diverged_at'] is None else r['diverged_at']} | "
                      f"{fmt(r['seconds_per_iteration'])} |")
@@ -211,29 +209,40 @@ def markdown(doc: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def label(key: str, r: dict) -> str:
+    s = r["settings"]
+    clip = f", clip {s['clip_gradients']:g}" if s["clip_gradients"] > 0 else ""
+    return f"{key.split('/')[1]} ({s['type']}{clip})"
+
+
 def plot(doc: dict, path: Path) -> None:
+    """Fig. 2 of the paper (training loss against iteration), one panel per net, log scale; a
+    diverged run is cut at the top of the stable runs' range and annotated with its last losses."""
     readings = doc.get("readings", {})
     nets = [m for m in PAPER_NETS if any(k.startswith(m + "/") for k in readings)]
     if not nets:
         return
     fig, axes = new_figure(1, len(nets), size=(6.0 * len(nets), 4.5))
     for ax, model in zip(axes[0], nets):
-        for key, r in readings.items():
-            if not key.startswith(model + "/"):
-                continue
+        runs = {k: r for k, r in readings.items() if k.startswith(model + "/")}
+        stable = [v for r in runs.values() if r["diverged_at"] is None for v in r["losses"]]
+        top = 3 * max(stable) if stable else None
+        for key, r in runs.items():
             y = np.asarray(r["losses"], float)
-            ok = np.isfinite(y)
-            label = key.split("/")[1] + f" ({r['settings']['type']})"
+            ok = np.isfinite(y) & (y <= top if top else True)
+            text = label(key, r)
             if r["diverged_at"] is not None:
-                label += f", diverged at {r['diverged_at']}"
-            line, = ax.plot(np.arange(len(y))[ok], y[ok], lw=1, label=label)
-            if r["diverged_at"] is not None and ok.any():
-                last = np.flatnonzero(ok)[-1]
-                ax.plot([last], [y[last]], "x", ms=10, color=line.get_color())
+                text += (f": {' → '.join(f'{v:.3g}' for v in y)} (iterations 0–{len(y) - 1}),"
+                         " stopped")
+            line, = ax.plot(np.arange(len(y))[ok], y[ok], lw=1, label=text)
+            if r["diverged_at"] is not None and top:
+                ax.plot([r["diverged_at"]], [top], "x", ms=10, color=line.get_color())
         ax.set_yscale("log")
+        if top:
+            ax.set_ylim(top=top * 1.5)
         ax.set_xlabel("iteration")
         ax.set_ylabel("training loss (Σ loss_weight · loss)")
-        ax.set_title(f"{model}, batch {doc['config']['batch']}, random init")
+        ax.set_title(f"{model}, TRAIN batch {doc['config']['batch']}, random init")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     save_figure(fig, path)
@@ -242,7 +251,8 @@ def plot(doc: dict, path: Path) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--parts", default="readings,costs",
-                   help="readings, costs or both (default readings,costs)")
+                   help="readings, costs, both (default), or report (only rewrite the .md and "
+                        ".png from the .json)")
     p.add_argument("--nets", default=",".join(PAPER_NETS))
     p.add_argument("--solvers", default=",".join(SOLVERS),
                    help="solver file names in caffe_models/<net>/ (a missing one is skipped)")
@@ -264,24 +274,29 @@ def main(argv=None) -> int:
     machine = {"date": now, "threads": torch.get_num_threads(), "cpu": cpu_name(),
                "python": sys.version.split()[0], "torch": torch.__version__}
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.with_suffix(".log").write_text("")   # one run's log (not kept in git)
-    log_file = log.add_file(args.out.with_suffix(".log"))
-    log.set_stream(open(os.devnull, "w"))
 
     def save():
         atomic_write(json_path, json.dumps(doc, indent=1) + "\n")
 
-    if "readings" in parts:
-        doc["config"] = {**machine, "scene": args.scene, "batch": args.batch,
-                         "iterations": args.iterations, "seed": args.seed}
-        doc["readings"] = {}
-        run_readings(args, doc["readings"], save)
-    if "costs" in parts:
-        doc["costs_config"] = {**machine, "scene": args.scene}
-        doc["costs"] = {}
-        run_costs(args, doc["costs"], save)
-    log.remove_file(log_file)
-    save()
+    if parts & {"readings", "costs"}:
+        args.out.with_suffix(".log").write_text("")   # this run's log (not kept in git)
+        log_file = log.add_file(args.out.with_suffix(".log"))
+        log.set_stream(open(os.devnull, "w"))
+        if "readings" in parts:
+            t = time.perf_counter()
+            doc["config"] = {**machine, "scene": args.scene, "batch": args.batch,
+                             "iterations": args.iterations, "seed": args.seed}
+            doc["readings"] = {}
+            run_readings(args, doc["readings"], save)
+            doc["config"]["wall_s"] = round(time.perf_counter() - t, 1)
+        if "costs" in parts:
+            t = time.perf_counter()
+            doc["costs_config"] = {**machine, "scene": args.scene}
+            doc["costs"] = {}
+            run_costs(args, doc["costs"], save)
+            doc["costs_config"]["wall_s"] = round(time.perf_counter() - t, 1)
+        log.remove_file(log_file)
+        save()
     atomic_write(args.out.with_suffix(".md"), markdown(doc))
     plot(doc, args.out.with_suffix(".png"))
     print(markdown(doc))
