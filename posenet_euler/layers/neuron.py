@@ -124,7 +124,8 @@ class PowerLayer(_Neuron):
 
 @register("Dropout")
 class DropoutLayer(_Neuron):
-    """TRAIN: keep each entry with probability 1-p and scale kept ones by 1/(1-p); TEST: identity."""
+    """TRAIN: keep each entry with probability 1-p and scale kept ones by 1/(1-p); TEST: identity,
+    unless ``sample_weights_test`` (caffe-posenet) asks for TRAIN's masks in TEST too."""
 
     def setup(self, bottom_shapes):
         p = float(self.param.dropout_param.dropout_ratio)
@@ -132,6 +133,8 @@ class DropoutLayer(_Neuron):
             raise self.error(f"dropout_ratio must be in [0, 1), got {p}")
         self.ratio = p
         self.scale = 1.0 / (1.0 - p)
+        # caffe-posenet's sample_weights_test: masks in TEST too (Bayesian PoseNet's MC dropout).
+        self.sample_test = bool(self.param.dropout_param.sample_weights_test)
         # A private stream, seeded from the net's generator, keeps masks reproducible per seed and
         # independent of how many other layers draw random numbers at forward time.
         seed = int(torch.randint(0, 2 ** 62, (1,), generator=self.ctx.generator).item())
@@ -161,7 +164,7 @@ class DropoutLayer(_Neuron):
         return keep.mul_(self.scale)
 
     def forward(self, x):
-        if self.phase != "TRAIN" or self.ratio == 0.0:
+        if (self.phase != "TRAIN" and not self.sample_test) or self.ratio == 0.0:
             return x
         return x * self._mask(x)
 
