@@ -7,15 +7,18 @@ layer module registers all of them, and a mistyped or broken family fails loudly
 from . import (  # noqa: F401  (imported for their @register side effect)
     common,
     data,
+    dummy_data,
     extensions,
     hdf5_data,
     image_data,
     input,
     loss,
+    loss_contrastive,
     neuron,
     normalization,
     normalization_lrn,
     pooling,
+    python_layer,
     vision,
 )
 from .base import BuildContext, Layer, known_types, layer_class, register

@@ -43,10 +43,25 @@ def known_types() -> list[str]:
     return sorted(_REGISTRY)
 
 
+# Caffe 1.0's layer types that this port does not implement: named as such, not as typos.
+UNSUPPORTED = {
+    "WindowData": "R-CNN's window data layer; feed the crops through Data, ImageData or Input",
+    "MemoryData": "feed arrays through an Input layer (pycaffe: net.blobs[...].data[...] = x)",
+    **dict.fromkeys(("BatchReindex", "Crop", "Embed", "Filter", "HDF5Output", "HingeLoss",
+                     "Im2col", "InfogainLoss", "LSTM", "MultinomialLogisticLoss", "MVN",
+                     "Parameter", "Recurrent", "Reduction", "RNN", "SPP", "Swish", "Tile",
+                     "Clip"), ""),
+}
+
+
 def layer_class(type_name: str, layer_name: str = "?") -> type["Layer"]:
     try:
         return _REGISTRY[type_name]
     except KeyError:
+        if type_name in UNSUPPORTED:
+            hint = UNSUPPORTED[type_name]
+            raise NetError(f"layer '{layer_name}': Caffe's layer type '{type_name}' is not "
+                           f"supported by posenet-euler" + (f" ({hint})" if hint else "")) from None
         raise NetError(
             f"layer '{layer_name}': unknown type '{type_name}'. Known types: "
             + ", ".join(sorted(_REGISTRY))) from None
