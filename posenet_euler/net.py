@@ -8,9 +8,11 @@ sums the gradients), and each parameter receives its ParamSpec's lr_mult / decay
 from __future__ import annotations
 
 import copy
+import numbers
 from collections import OrderedDict
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Iterable, Mapping
+from typing import Iterable
 
 import numpy as np
 import torch
@@ -22,8 +24,10 @@ from .caffe import caffe_pb2
 from .caffe.io import array_to_blob, read_caffemodel, read_net_param, write_caffemodel
 from .errors import ModelFileError, NetError
 from .layers.base import BuildContext, Layer, layer_class
+from .layers.python_layer import BlobError
 
 PHASES = {"TRAIN": caffe_pb2.TRAIN, "TEST": caffe_pb2.TEST}
+AUTO_TOP = "(automatic)"   # Caffe's name for the top it adds to a loss layer given none
 
 
 def phase_name(phase) -> str:
@@ -32,7 +36,55 @@ def phase_name(phase) -> str:
         if up not in PHASES:
             raise NetError(f"unknown phase '{phase}' (use TRAIN or TEST)")
         return up
+    if isinstance(phase, bool) or int(phase) not in (caffe_pb2.TRAIN, caffe_pb2.TEST):
+        raise NetError(f"unknown phase {phase!r} (use TRAIN or TEST, or caffe.TRAIN = 0 / "
+                       f"caffe.TEST = 1)")
     return "TRAIN" if int(phase) == caffe_pb2.TRAIN else "TEST"
+
+
+def _phase_in_weights(weights, phase):
+    """pycaffe's ``Net(model, caffe.TRAIN)`` passes the phase (an int) where our second argument,
+    the weights, goes; ``caffe.TRAIN == 0`` would read as "no weights" and build a TEST net."""
+    if isinstance(weights, numbers.Integral) and not isinstance(weights, bool):
+        if phase is not None:
+            raise NetError(f"Net(model, {weights!r}, phase={phase!r}): the second argument is the "
+                           f"weights file; give the phase once")
+        return None, phase_name(int(weights))
+    return weights, ("TEST" if phase is None else phase)
+
+
+class CaffeTensor(torch.Tensor):
+    """What ``Net.blobs`` holds: a torch Tensor whose ``.diff`` is refused, since torch's
+    ``Tensor.diff`` is a finite difference, not Caffe's gradient of the blob."""
+
+    __torch_function__ = torch._C._disabled_torch_function_impl   # results are plain Tensors
+
+    @property
+    def diff(self):
+        raise BlobError("Net.blobs holds torch Tensors: .diff would be torch's finite difference, "
+                        "not Caffe's blob gradient; use posenet_euler.pycaffe.Net for pycaffe's "
+                        "blob.data / blob.diff, or call .retain_grad() before backward and read "
+                        ".grad")
+
+
+class BlobView(Mapping):
+    """``Net.blobs``: the last forward's blobs by name (read-only), as :class:`CaffeTensor`."""
+
+    def __init__(self, blobs: Mapping):
+        self._blobs = blobs
+
+    def __getitem__(self, name):
+        t = self._blobs[name]
+        return t.as_subclass(CaffeTensor) if type(t) is torch.Tensor else t
+
+    def __iter__(self):
+        return iter(self._blobs)
+
+    def __len__(self):
+        return len(self._blobs)
+
+    def __repr__(self):
+        return f"BlobView({list(self._blobs)})"
 
 
 def state_meets_rule(state, rule) -> bool:
@@ -118,9 +170,10 @@ class Net(nn.Module):
     ``.caffemodel`` / ``.caffemodel.h5`` loaded with :meth:`copy_from`.
     """
 
-    def __init__(self, model, weights=None, phase="TEST", stages: Iterable[str] = (), level: int = 0,
+    def __init__(self, model, weights=None, phase=None, stages: Iterable[str] = (), level: int = 0,
                  *, seed: int = 0, root: str | Path | None = None, rank: int = 0, world_size: int = 1):
         super().__init__()
+        weights, phase = _phase_in_weights(weights, phase)
         source = _source_path(model)
         net_param = read_net_param(model)
         self.phase = phase_name(phase)
@@ -140,7 +193,7 @@ class Net(nn.Module):
         if not kept:
             raise NetError(_empty_net_message(net_param, state, source))
         self._build(kept)
-        self.blobs: "OrderedDict[str, torch.Tensor]" = OrderedDict()
+        self.blobs = OrderedDict()
         self.loss: torch.Tensor | None = None
         if weights:
             for w in str(weights).split(","):
@@ -155,6 +208,8 @@ class Net(nn.Module):
         self._layer_names: list[str] = []
         self.bottom_names: "OrderedDict[str, list[str]]" = OrderedDict()
         self.top_names: "OrderedDict[str, list[str]]" = OrderedDict()
+        self.layer_bottoms: list[list[str]] = []
+        self.layer_tops: list[list[str]] = []
         self._loss_weights: list[list[float]] = []
         self._detach: list[list[bool]] = []
         self.blob_names: list[str] = []
@@ -167,9 +222,14 @@ class Net(nn.Module):
                 lp.phase = PHASES[self.phase]
             where = f" in {self.source}" if self.source else ""
             if lp.name in seen_names:
-                raise NetError(f"layer '{lp.name}'{where}: duplicate layer name")
+                # Caffe accepts it (BVLC's mnist_autoencoder has two 'loss' layers); by name
+                # (layer_dict, params, copy_from) the later layer is found, as Caffe's index.
+                log.warning(f"layer name '{lp.name}'{where} is used twice; by name the later "
+                            f"layer is found, as in Caffe")
             seen_names.add(lp.name)
             cls = layer_class(lp.type, lp.name)
+            if cls.IS_LOSS and not len(lp.top):
+                lp.top.append(AUTO_TOP)    # Caffe's AutoTopBlobs: a loss top no layer can read
             bottom_shapes = []
             for i, b in enumerate(lp.bottom):
                 if b not in shapes:
@@ -184,6 +244,9 @@ class Net(nn.Module):
                                    f"produced by multiple sources")
             layer = cls(lp, bottom_shapes, self.ctx)
             for t, s in zip(lp.top, layer.top_shapes):
+                if t == AUTO_TOP:
+                    self.blob_names.append(t)
+                    continue
                 if t not in shapes:
                     self.blob_names.append(t)
                 shapes[t] = s
@@ -201,6 +264,8 @@ class Net(nn.Module):
             self._layer_names.append(lp.name)
             self.bottom_names[lp.name] = list(lp.bottom)
             self.top_names[lp.name] = list(lp.top)
+            self.layer_bottoms.append(list(lp.bottom))   # by index: names may repeat (Caffe)
+            self.layer_tops.append(list(lp.top))
         # Caffe keeps the still-unconsumed blobs in a std::set, so outputs come in name order; log
         # lines number them ("Train net output #0") in that order.
         self.outputs: list[str] = sorted(available)
@@ -237,6 +302,15 @@ class Net(nn.Module):
         return ([1.0] + [0.0] * (n - 1)) if (layer.IS_LOSS and n) else [0.0] * n
 
     # -- pycaffe-shaped views ------------------------------------------------------------------
+    @property
+    def blobs(self) -> BlobView:
+        """The last forward's blobs by name (an in-place top holds its last value)."""
+        return BlobView(self._blobs)
+
+    @blobs.setter
+    def blobs(self, value) -> None:
+        self._blobs = value
+
     @property
     def layers(self) -> list[Layer]:
         return list(self.layer_list)
@@ -289,12 +363,11 @@ class Net(nn.Module):
         blobs: "OrderedDict[str, torch.Tensor]" = OrderedDict()
         loss = None
         for idx, layer in enumerate(self.layer_list):
-            lp_name = self._layer_names[idx]
             if idx in self._input_layers:
-                tops = [layer.value(t, inputs.get(t), dev, dtype) for t in self.top_names[lp_name]]
+                tops = [layer.value(t, inputs.get(t), dev, dtype) for t in self.layer_tops[idx]]
             else:
                 bottoms = []
-                for b, det in zip(self.bottom_names[lp_name], self._detach[idx]):
+                for b, det in zip(self.layer_bottoms[idx], self._detach[idx]):
                     t = blobs[b]
                     bottoms.append(t.detach() if det else t)
                 tops = layer(*bottoms)
@@ -304,7 +377,7 @@ class Net(nn.Module):
                     tops = [t.to(dev, non_blocking=True) for t in tops]
                     if dtype != torch.float32:
                         tops = [t.to(dtype) for t in tops]
-            for name, t, w in zip(self.top_names[lp_name], tops, self._loss_weights[idx]):
+            for name, t, w in zip(self.layer_tops[idx], tops, self._loss_weights[idx]):
                 blobs[name] = t
                 if w:
                     term = w * t.sum()
@@ -323,7 +396,7 @@ class Net(nn.Module):
         """Each output blob of the last forward with its loss weight, for Caffe-style log lines."""
         out = OrderedDict()
         for idx, name in enumerate(self._layer_names):
-            for t, w in zip(self.top_names[name], self._loss_weights[idx]):
+            for t, w in zip(self.layer_tops[idx], self._loss_weights[idx]):
                 if t in self.outputs:
                     out[t] = (self.blobs[t], w)
         return out
@@ -390,6 +463,8 @@ class Net(nn.Module):
         for layer in self.layer_list:
             lp = out.layer.add()
             lp.CopyFrom(layer.param)
+            if AUTO_TOP in lp.top:
+                del lp.top[:]
             del lp.blobs[:]
             for p in layer.blobs:
                 lp.blobs.append(array_to_blob(p.detach().cpu().numpy()))

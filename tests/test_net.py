@@ -85,8 +85,6 @@ def test_shared_params_by_name():
     ('layer { name: "x" type: "Input" top: "x" input_param { shape { dim: 1 } } }\n'
      'layer { name: "r1" type: "ReLU" bottom: "x" top: "y" }\n'
      'layer { name: "r2" type: "ReLU" bottom: "x" top: "y" }', ["'r2'", "multiple sources"]),
-    ('layer { name: "x" type: "Input" top: "x" input_param { shape { dim: 1 } } }\n'
-     'layer { name: "x" type: "ReLU" bottom: "x" top: "x" }', ["'x'", "duplicate"]),
 ])
 def test_build_errors_name_the_layer(proto, words):
     with pytest.raises(NetError) as ei:
@@ -177,3 +175,73 @@ def test_module_behaviour_state_dict_and_double():
     net.forward(data=x.float(), label=torch.zeros(2, 2))
     sd = net.state_dict()
     assert any(k.endswith("blobs.0") for k in sd)
+
+
+# -- what Caffe accepts, and the pycaffe traps (issue 16) -------------------------------------------
+
+def test_an_int_second_argument_is_pycaffes_phase_not_missing_weights():
+    # pycaffe's Net(model, caffe.TRAIN): TRAIN == 0 used to read as "no weights" -> a TEST net.
+    assert Net(TINY, caffe_pb2.TRAIN).phase == "TRAIN"
+    assert "drop" in Net(TINY, caffe_pb2.TRAIN).layer_names
+    assert Net(TINY, caffe_pb2.TEST).phase == "TEST"
+    with pytest.raises(NetError, match="give the phase once"):
+        Net(TINY, 0, phase="TEST")
+    with pytest.raises(NetError, match="unknown phase 5"):
+        Net(TINY, phase=5)
+
+
+def test_blob_diff_is_refused_not_torchs_finite_difference():
+    net = Net(TINY)
+    net.forward(data=torch.randn(2, 3), label=torch.randn(2, 2))
+    blob = net.blobs["ip1"]
+    with pytest.raises(NetError, match="pycaffe") as ei:
+        blob.diff
+    assert isinstance(ei.value, AttributeError) and not hasattr(blob, "diff")
+    assert type(blob * 2) is torch.Tensor and torch.equal(blob.detach(), net.blobs["ip1"].detach())
+    assert sorted(net.blobs) == sorted(set(net.blob_names)) and len(net.blobs) == len(set(net.blob_names))
+
+
+def test_one_layer_name_twice_builds_as_in_caffe(tmp_path):
+    # BVLC's mnist_autoencoder names two layers "loss"; Caffe builds it, and by name finds the later.
+    proto = """
+    layer { name: "x" type: "Input" top: "x" input_param { shape { dim: 2 dim: 3 } } }
+    layer { name: "ip" type: "InnerProduct" bottom: "x" top: "a" inner_product_param { num_output: 3 } }
+    layer { name: "ip" type: "InnerProduct" bottom: "a" top: "b"
+            inner_product_param { num_output: 2 weight_filler { type: "gaussian" } } }
+    layer { name: "loss" type: "EuclideanLoss" bottom: "a" bottom: "x" top: "l1" }
+    layer { name: "loss" type: "EuclideanLoss" bottom: "b" bottom: "b" top: "l2" loss_weight: 0 }
+    """
+    net = Net(proto)
+    x = torch.randn(2, 3)
+    net.forward(x=x)
+    first, second = net.layers[1], net.layers[2]
+    assert net.layer_dict["ip"] is second and net.params["ip"][0].shape == (2, 3)
+    a = x @ first.blobs[0].T + first.blobs[1]
+    assert torch.allclose(net.blobs["l1"], ((a - x) ** 2).sum() / 4)
+    assert float(net.blobs["l2"].detach()) == 0.0 and torch.allclose(net.loss, net.blobs["l1"])
+    with torch.no_grad():
+        second.blobs[0].fill_(0.5)
+    net.save(tmp_path / "w.caffemodel")
+    other = Net(proto)
+    other.copy_from(tmp_path / "w.caffemodel")
+    # the file holds both "ip" layers; like Caffe's name index, the later layer gets the weights
+    assert torch.all(other.layers[2].blobs[0] == 0.5)
+
+
+def test_a_loss_layer_without_top_gets_caffes_automatic_top():
+    proto = """
+    layer { name: "p" type: "Input" top: "p" input_param { shape { dim: 4 dim: 2 } } }
+    layer { name: "t" type: "Input" top: "t" input_param { shape { dim: 4 dim: 2 } } }
+    layer { name: "loss" type: "EuclideanLoss" bottom: "p" bottom: "t" loss_weight: 3 }
+    """
+    net = Net(proto)
+    p, t = torch.randn(4, 2), torch.randn(4, 2)
+    assert net.forward(p=p, t=t) == {} and net.outputs == []
+    assert torch.allclose(net.loss, 3 * ((p - t) ** 2).sum() / 8)
+    assert list(net.to_proto().layer[2].top) == []
+
+
+@pytest.mark.parametrize("kind", ["WindowData", "MemoryData", "Crop"])
+def test_caffe_types_we_do_not_implement_say_so_by_name(kind):
+    with pytest.raises(NetError, match=f"Caffe's layer type '{kind}' is not supported"):
+        Net(f'layer {{ name: "d" type: "{kind}" top: "d" }}')
