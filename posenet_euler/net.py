@@ -8,9 +8,7 @@ sums the gradients), and each parameter receives its ParamSpec's lr_mult / decay
 from __future__ import annotations
 
 import copy
-import numbers
 from collections import OrderedDict
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Iterable
 
@@ -24,67 +22,8 @@ from .caffe import caffe_pb2
 from .caffe.io import array_to_blob, read_caffemodel, read_net_param, write_caffemodel
 from .errors import ModelFileError, NetError
 from .layers.base import BuildContext, Layer, layer_class
-from .layers.python_layer import BlobError
 
-PHASES = {"TRAIN": caffe_pb2.TRAIN, "TEST": caffe_pb2.TEST}
-AUTO_TOP = "(automatic)"   # Caffe's name for the top it adds to a loss layer given none
-
-
-def phase_name(phase) -> str:
-    if isinstance(phase, str):
-        up = phase.upper()
-        if up not in PHASES:
-            raise NetError(f"unknown phase '{phase}' (use TRAIN or TEST)")
-        return up
-    if isinstance(phase, bool) or int(phase) not in (caffe_pb2.TRAIN, caffe_pb2.TEST):
-        raise NetError(f"unknown phase {phase!r} (use TRAIN or TEST, or caffe.TRAIN = 0 / "
-                       f"caffe.TEST = 1)")
-    return "TRAIN" if int(phase) == caffe_pb2.TRAIN else "TEST"
-
-
-def _phase_in_weights(weights, phase):
-    """pycaffe's ``Net(model, caffe.TRAIN)`` passes the phase (an int) where our second argument,
-    the weights, goes; ``caffe.TRAIN == 0`` would read as "no weights" and build a TEST net."""
-    if isinstance(weights, numbers.Integral) and not isinstance(weights, bool):
-        if phase is not None:
-            raise NetError(f"Net(model, {weights!r}, phase={phase!r}): the second argument is the "
-                           f"weights file; give the phase once")
-        return None, phase_name(int(weights))
-    return weights, ("TEST" if phase is None else phase)
-
-
-class CaffeTensor(torch.Tensor):
-    """What ``Net.blobs`` holds: a torch Tensor whose ``.diff`` is refused, since torch's
-    ``Tensor.diff`` is a finite difference, not Caffe's gradient of the blob."""
-
-    __torch_function__ = torch._C._disabled_torch_function_impl   # results are plain Tensors
-
-    @property
-    def diff(self):
-        raise BlobError("Net.blobs holds torch Tensors: .diff would be torch's finite difference, "
-                        "not Caffe's blob gradient; use posenet_euler.pycaffe.Net for pycaffe's "
-                        "blob.data / blob.diff, or call .retain_grad() before backward and read "
-                        ".grad")
-
-
-class BlobView(Mapping):
-    """``Net.blobs``: the last forward's blobs by name (read-only), as :class:`CaffeTensor`."""
-
-    def __init__(self, blobs: Mapping):
-        self._blobs = blobs
-
-    def __getitem__(self, name):
-        t = self._blobs[name]
-        return t.as_subclass(CaffeTensor) if type(t) is torch.Tensor else t
-
-    def __iter__(self):
-        return iter(self._blobs)
-
-    def __len__(self):
-        return len(self._blobs)
-
-    def __repr__(self):
-        return f"BlobView({list(self._blobs)})"
+from .net_views import AUTO_TOP, PHASES, BlobView, CaffeTensor, phase_in_weights, phase_name  # noqa: F401
 
 
 def state_meets_rule(state, rule) -> bool:
@@ -173,7 +112,7 @@ class Net(nn.Module):
     def __init__(self, model, weights=None, phase=None, stages: Iterable[str] = (), level: int = 0,
                  *, seed: int = 0, root: str | Path | None = None, rank: int = 0, world_size: int = 1):
         super().__init__()
-        weights, phase = _phase_in_weights(weights, phase)
+        weights, phase = phase_in_weights(weights, phase)
         source = _source_path(model)
         net_param = read_net_param(model)
         self.phase = phase_name(phase)
