@@ -22,8 +22,8 @@ from .caffe import caffe_pb2
 from .caffe.io import array_to_blob, read_caffemodel, read_net_param, write_caffemodel
 from .errors import ModelFileError, NetError
 from .layers.base import BuildContext, Layer, layer_class
-
-from .net_views import AUTO_TOP, PHASES, BlobView, CaffeTensor, phase_in_weights, phase_name  # noqa: F401
+from .net_views import (AUTO_TOP, PHASES, BlobView, CaffeTensor,  # noqa: F401  (re-exported)
+                        phase_in_weights, phase_name)
 
 
 def state_meets_rule(state, rule) -> bool:
