@@ -1,6 +1,6 @@
 """The small types behind posenet_euler.Net's pycaffe-shaped surface: phases, the blob view.
 
-``Net.blobs`` holds :class:`CaffeTensor`\ s: torch Tensors whose ``.diff`` is refused, since
+``Net.blobs`` holds :class:`CaffeTensor` objects: torch Tensors whose ``.diff`` is refused, since
 torch's ``Tensor.diff`` is a finite difference and Caffe's ``blob.diff`` is a gradient; pycaffe's
 numpy blobs are :mod:`posenet_euler.pycaffe`'s.
 """
