@@ -43,6 +43,10 @@ def register(sub):
                    help="orientation output blob (default: the last head's '*rot*', '*euler*', "
                         "'*wpqr*' or '*quat*')")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--mc-samples", type=int, default=0, metavar="N",
+                   help="Bayesian PoseNet: N forwards per frame with dropout sampled; the mean is "
+                        "the prediction, the trace of the samples' covariance the uncertainty "
+                        "(uncertainty.csv, uncertainty.png)")
     p.set_defaults(func=run, _parser=p)
     return p
 
@@ -59,11 +63,15 @@ def run(args) -> int:
     else:
         lmdb = Path(args.lmdb)
     device = select_device(args.gpu)
+    from ..paper import bayesian
+    mc = bayesian.MCDropout(args.mc_samples) if args.mc_samples else None
     res = evaluate.evaluate(args.model, args.weights, lmdb, label=args.label, mean=args.mean,
                             no_mean=args.no_mean, batch=args.batch, device=device,
                             xyz_blob=args.xyz_blob, rot_blob=args.rot_blob,
-                            euler_seq=args.euler_seq, rotation=args.rotation)
+                            euler_seq=args.euler_seq, rotation=args.rotation, predict=mc)
     out = Path(args.out) if args.out else Path(args.weights.split(",")[0]).resolve().parent
+    if mc:
+        print(bayesian.summary_line(bayesian.write_uncertainty(res, mc, out, not args.no_plots)))
     evaluate.write_results(res, out, plots=not args.no_plots)
     for line in evaluate.summary_lines(res.summary):
         print(line)

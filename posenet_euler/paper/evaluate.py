@@ -282,10 +282,11 @@ def _rot_kind(n: int, what: str) -> str:
 def evaluate(model, weights, lmdb, *, label: str | None = None, mean=None, no_mean: bool = False,
              batch: int = 32, device="cpu", xyz_blob: str | None = None,
              rot_blob: str | None = None, euler_seq: str | None = None,
-             rotation: str | None = None) -> EvalResult:
+             rotation: str | None = None, predict=None) -> EvalResult:
     """Errors of ``model`` with ``weights`` over every frame of ``lmdb``. ``euler_seq`` /
     ``rotation``: the Euler convention the net's angles are in, which must be the LMDB's
-    (default: the manifest's)."""
+    (default: the manifest's). ``predict(net, feed, xyz, rot, n)`` -> (positions, rotations)
+    replaces the single forward (paper/bayesian.py's MC dropout)."""
     import torch
 
     from ..caffe.io import read_binaryproto
@@ -332,9 +333,12 @@ def evaluate(model, weights, lmdb, *, label: str | None = None, mean=None, no_me
             feed = {"data": torch.from_numpy(imgs)}
             if "label" in net.inputs:
                 feed["label"] = torch.from_numpy(labs.astype(np.float32))
-            net.forward(**feed)
-            p = net.blobs[xyz_name].detach().to("cpu", torch.float64).numpy().reshape(len(bkeys), -1)
-            r = net.blobs[rot_name].detach().to("cpu", torch.float64).numpy().reshape(len(bkeys), -1)
+            if predict is not None:
+                p, r = predict(net, feed, xyz_name, rot_name, len(bkeys))
+            else:
+                net.forward(**feed)
+                p = net.blobs[xyz_name].detach().to("cpu", torch.float64).numpy().reshape(len(bkeys), -1)
+                r = net.blobs[rot_name].detach().to("cpu", torch.float64).numpy().reshape(len(bkeys), -1)
             if p.shape[1] != 3:
                 raise NetError(f"blob '{xyz_name}' has {p.shape[1]} values per frame, expected 3")
             keys += bkeys
