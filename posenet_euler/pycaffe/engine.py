@@ -74,7 +74,6 @@ class Engine:
             self.graph[i] = None
         with torch.set_grad_enabled(self.record):
             for i in range(start, end + 1):
-                name = core._layer_names[i]
                 layer = core.layer_list[i]
                 tops = core.layer_tops[i]
                 if i in core._input_layers:
@@ -103,7 +102,6 @@ class Engine:
     def _replay(self, i: int):
         core = self.core
         layer = core.layer_list[i]
-        name = core._layer_names[i]
         if layer.IS_DATA_SOURCE or not core.layer_bottoms[i]:
             return None
         with torch.enable_grad():
@@ -121,9 +119,7 @@ class Engine:
         written: dict[str, bool] = {}
         for i in range(start, end - 1, -1):
             g = self.graph[i]
-            name = core._layer_names[i]
             tops = core.layer_tops[i]
-            top_grads = [self.blobs[t].diff_tensor().clone() for t in tops]
             for t in tops:
                 written[t] = False
             if not self.plan[i] or i in core._input_layers:
@@ -135,7 +131,9 @@ class Engine:
                 if g is None:
                     continue
             outs, ins = g
-            pairs = [(o, d.to(o.dtype)) for o, d in zip(outs, top_grads) if o.requires_grad]
+            # copies: an in-place layer's bottom diff overwrites its top diff below
+            pairs = [(o, self.blobs[t].diff_tensor().clone().to(o.dtype))
+                     for o, t in zip(outs, tops) if o.requires_grad]
             if not pairs:
                 continue
             layer = core.layer_list[i]
