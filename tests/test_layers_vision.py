@@ -155,17 +155,25 @@ POOL_CONFIGS = [
 ]
 
 
-@pytest.mark.parametrize("method", ["MAX", "AVE"])
-@pytest.mark.parametrize("use_torch", [True, False])
+POOL_IMPLS = ["compiled", "torch", "padded"]   # numba loops (layers.compiled), ATen kernels, explicit padding
+
+
+def set_pool_impl(layer, impl: str) -> None:
+    layer.use_compiled_kernels = impl == "compiled"
+    layer.use_torch_kernels = impl != "padded"
+
+
+@pytest.mark.parametrize("method,impl", [("MAX", i) for i in POOL_IMPLS]
+                         + [("AVE", i) for i in POOL_IMPLS if i != "compiled"])
 @pytest.mark.parametrize("cfg", POOL_CONFIGS)
-def test_pooling_matches_caffe_loops(method, use_torch, cfg):
+def test_pooling_matches_caffe_loops(method, impl, cfg):
     (h, w), k, s, p, ceil = cfg
     param = (f"pooling_param {{ pool: {method} kernel_h: {k[0]} kernel_w: {k[1]} stride_h: {s[0]} "
              f"stride_w: {s[1]} pad_h: {p[0]} pad_w: {p[1]} "
              f"round_mode: {'CEIL' if ceil else 'FLOOR'} }}")
     net = one_layer((2, 3, h, w), "Pooling", param)
     layer = net.layer_dict["l"]
-    layer.use_torch_kernels = use_torch
+    set_pool_impl(layer, impl)
     x = torch.from_numpy(np.random.default_rng(h * 100 + w).standard_normal((2, 3, h, w)))
     y_ref, _, backward = caffe_pool_ref(x.numpy(), method, k, s, p, ceil)
     xt = x.clone().requires_grad_(True)
@@ -177,29 +185,71 @@ def test_pooling_matches_caffe_loops(method, use_torch, cfg):
     np.testing.assert_allclose(xt.grad.numpy(), backward(dy), rtol=1e-12, atol=1e-12)
 
 
-def test_max_pool_window_outside_image_is_minus_flt_max_like_caffe():
+@pytest.mark.parametrize("impl", POOL_IMPLS)
+def test_max_pool_window_outside_image_is_minus_flt_max_like_caffe(impl):
     net = one_layer((1, 1, 4, 4), "Pooling", "pooling_param { pool: MAX kernel_size: 1 stride: 2 }")
-    y = net.forward(x=torch.randn(1, 1, 4, 4))["y"]
+    set_pool_impl(net.layer_dict["l"], impl)
+    x = torch.randn(1, 1, 4, 4, requires_grad=True)
+    y = net.forward(x=x)["y"]
     assert y.shape == (1, 1, 3, 3)
-    assert float(y[0, 0, 2, 0]) == -FLT_MAX
+    assert float(y.detach()[0, 0, 2, 0]) == -FLT_MAX
+    y.sum().backward()        # the empty window routes its diff nowhere
+    assert float(x.grad.sum()) == 4.0
 
 
-@pytest.mark.parametrize("use_torch", [True, False])
-def test_max_pool_mask_top_is_caffe_argmax(use_torch):
+@pytest.mark.parametrize("impl", POOL_IMPLS)
+def test_max_pool_mask_top_is_caffe_argmax(impl):
     param = "pooling_param { pool: MAX kernel_size: 3 stride: 2 pad: 1 }"
     net = one_layer((2, 2, 7, 6), "Pooling", param, tops=("y", "mask"))
-    net.layer_dict["l"].use_torch_kernels = use_torch
+    set_pool_impl(net.layer_dict["l"], impl)
     x = torch.randn(2, 2, 7, 6, generator=torch.Generator().manual_seed(3))
     net.forward(x=x)
     _, mask, _ = caffe_pool_ref(x.double().numpy(), "MAX", (3, 3), (2, 2), (1, 1))
     np.testing.assert_array_equal(net.blobs["mask"].numpy(), mask)
 
 
-def test_max_pool_ties_take_the_first_max():
+@pytest.mark.parametrize("impl", POOL_IMPLS)
+def test_max_pool_ties_take_the_first_max(impl):
     x = torch.zeros(1, 1, 2, 2, requires_grad=True)
     net = one_layer((1, 1, 2, 2), "Pooling", "pooling_param { pool: MAX kernel_size: 2 }")
+    set_pool_impl(net.layer_dict["l"], impl)
     net.layer_dict["l"](x).sum().backward()
     np.testing.assert_array_equal(x.grad.numpy()[0, 0], [[1, 0], [0, 0]])
+
+
+def _pool_once(x, param, impl, dy=None):
+    net = one_layer(tuple(x.shape), "Pooling", param).to(x.dtype)
+    set_pool_impl(net.layer_dict["l"], impl)
+    xi = x.clone().requires_grad_(True)
+    y = net.layer_dict["l"](xi)
+    if dy is not None:
+        y.backward(dy)
+    return y.detach(), xi.grad
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("k,s,p,hw", [(1, 1, 0, 20), (3, 2, 0, 11), (3, 1, 1, 9), (5, 3, 2, 12),
+                                      (3, 3, 1, 8), (17, 1, 0, 17)])
+def test_compiled_max_pool_equals_torch_kernels_with_ties_and_nan(dtype, k, s, p, hw):
+    """The compiled loop against ATen on ReLU-like data (many tied zeros, as in GoogLeNet),
+    forward and backward, bit for bit; a 17x17 window (289 elements) takes the int32 winner
+    path. NaN never wins in Caffe (``>`` is false; ATen propagates it): with one NaN the
+    compiled loop equals ATen on the input with that NaN replaced by -FLT_MAX."""
+    param = f"pooling_param {{ pool: MAX kernel_size: {k} stride: {s} pad: {p} }}"
+    g = torch.Generator().manual_seed(k * 10 + s)
+    x = torch.relu(torch.randn(3, 4, hw, hw + 1, generator=g, dtype=dtype))
+    shape = one_layer(tuple(x.shape), "Pooling", param).blob_shapes["y"]
+    dy = torch.randn(shape, generator=g, dtype=dtype)
+    y, gx = _pool_once(x, param, "compiled", dy)
+    y_ref, gx_ref = _pool_once(x, param, "torch", dy)
+    assert tuple(y.shape) == shape
+    torch.testing.assert_close(y, y_ref, rtol=0, atol=0)
+    torch.testing.assert_close(gx, gx_ref, rtol=0, atol=0)
+    xn = x.clone()
+    xn[0, 0, 0, 0] = float("nan")
+    torch.testing.assert_close(_pool_once(xn, param, "compiled")[0],
+                               _pool_once(torch.nan_to_num(xn, nan=-FLT_MAX), param, "torch")[0],
+                               rtol=0, atol=0)
 
 
 def test_global_pooling_and_any_batch_size():
@@ -314,6 +364,31 @@ def test_lrn_across_channels_closed_form():
     sq = F.pad(x * x, (0, 0, 0, 0, 2, 2))
     scale = 1.5 + 0.5 / 5 * torch.stack([sq[:, c:c + 5].sum(1) for c in range(7)], 1)
     torch.testing.assert_close(net.layer_dict["l"].double()(x), x * scale ** -0.75)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("shape,size,beta", [((2, 7, 3, 2), 5, 0.75), ((1, 3, 4, 4), 5, 0.75),
+                                             ((2, 300, 2, 3), 3, 0.75), ((3, 9, 40, 30), 5, 0.6),
+                                             ((1, 6, 5, 5), 7, 0.5), ((1, 4, 3, 3), 1, 1.0)])
+def test_lrn_compiled_loops_equal_torch_formulation(dtype, shape, size, beta):
+    """Caffe's running sums (compiled) against the band-matrix / shifted-add formulation: fewer
+    channels than local_size, more than 256 (shifted adds), several 512-pixel blocks, and each
+    exponent branch (0.75, 0.5, 1, general)."""
+    param = f"lrn_param {{ local_size: {size} alpha: 0.3 beta: {beta} k: 1.5 }}"
+    g = torch.Generator().manual_seed(sum(shape))
+    x = torch.randn(shape, generator=g, dtype=dtype) * 2
+    dy = torch.randn(shape, generator=g, dtype=dtype)
+    res = []
+    for compiled in (True, False):
+        layer = one_layer(shape, "LRN", param).to(dtype).layer_dict["l"]
+        layer.use_compiled_kernels = compiled
+        xi = x.clone().requires_grad_(True)
+        y = layer(xi)
+        y.backward(dy)
+        res.append((y.detach(), xi.grad))
+    tol = dict(rtol=1e-5, atol=1e-6) if dtype == torch.float32 else dict(rtol=1e-12, atol=1e-13)
+    torch.testing.assert_close(res[0][0], res[1][0], **tol)
+    torch.testing.assert_close(res[0][1], res[1][1], **tol)
 
 
 def test_lrn_within_channel_ignores_k():

@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from torch.autograd.function import once_differentiable
 
+from . import compiled
 from .base import Layer, register
 
 ACROSS_CHANNELS, WITHIN_CHANNEL = 0, 1
@@ -81,6 +83,47 @@ class _CrossChannelLRN(torch.autograd.Function):
         return dx.to(ctx.in_dtype), None, None, None, None, None, None
 
 
+_BLOCK = 512        # pixels per work item: the loops' rings (2 x local_size rows) stay in L1
+
+
+class _CaffeLRN(torch.autograd.Function):
+    """ACROSS_CHANNELS on the compiled loops (:mod:`.compiled`): Caffe's running sums; the
+    node keeps the bottom (which its producer keeps anyway) and ``scale``, as Caffe keeps
+    ``scale_``; the top is recomputed in backward."""
+
+    @staticmethod
+    def forward(ctx, x, size: int, alpha: float, beta: float, k: float):
+        n, c = x.shape[:2]
+        npix = x.numel() // max(1, n * c)
+        blk = min(_BLOCK, max(1, npix))
+        items = n * (-(-npix // blk))
+        scale, y = torch.empty_like(x), torch.empty_like(x)
+        t = compiled.typed
+        compiled.split(compiled.kernels()["lrn_fwd"], items, x.numel() * size,
+                          x.detach().view(n, c, npix).numpy(), scale.view(n, c, npix).numpy(),
+                          y.view(n, c, npix).numpy(), size, t(x, alpha / size), t(x, k),
+                          t(x, beta), t(x, 1.0), blk)
+        ctx.save_for_backward(x, scale)
+        ctx.args = (size, 2.0 * alpha * beta / size, beta, blk, items)
+        return y
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, dy):
+        x, scale = ctx.saved_tensors
+        size, coeff, beta, blk, items = ctx.args
+        n, c = x.shape[:2]
+        npix = x.numel() // max(1, n * c)
+        dy = dy.contiguous()
+        dx = torch.empty_like(x)
+        t = compiled.typed
+        compiled.split(compiled.kernels()["lrn_bwd"], items, x.numel() * size,
+                          x.view(n, c, npix).numpy(), scale.view(n, c, npix).numpy(),
+                          dy.view(n, c, npix).numpy(), dx.view(n, c, npix).numpy(), size,
+                          t(x, coeff), t(x, beta), t(x, 1.0), blk)
+        return dx, None, None, None, None
+
+
 def lrn_across_channels(x: torch.Tensor, size: int, alpha: float, beta: float, k: float,
                         band: torch.Tensor | None = None):
     """Caffe's ACROSS_CHANNELS LRN of a 4-D tensor, with Caffe's backward."""
@@ -89,6 +132,10 @@ def lrn_across_channels(x: torch.Tensor, size: int, alpha: float, beta: float, k
 
 @register("LRN")
 class LRNLayer(Layer):
+    # ACROSS_CHANNELS on the compiled loops where they apply (NCHW float32/64 on the CPU);
+    # False keeps the torch formulation (tests compare them).
+    use_compiled_kernels = True
+
     def setup(self, bottom_shapes):
         lp = self.param.lrn_param
         self.size = int(lp.local_size)
@@ -120,6 +167,8 @@ class LRNLayer(Layer):
             raise self.error(f"input must have 4 axes (num, channels, height, width), got shape "
                              f"{tuple(x.shape)}")
         if self.region == ACROSS_CHANNELS:
+            if self.use_compiled_kernels and compiled.usable(x):
+                return _CaffeLRN.apply(x, self.size, self.alpha, self.beta, self.k)
             return _CrossChannelLRN.apply(x, self.size, self.alpha, self.beta, self.k, self.band,
                                           self.band_ones)
         sq = x * x

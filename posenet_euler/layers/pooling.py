@@ -15,7 +15,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch.autograd.function import once_differentiable
 
+from . import compiled
 from .base import Layer, register
 
 MAX, AVE, STOCHASTIC = 0, 1, 2
@@ -49,11 +51,49 @@ def ave_divisor(size: int, kernel: int, stride: int, pad: int, out: int) -> list
     return res
 
 
+class _CaffeMaxPool(torch.autograd.Function):
+    """MAX pooling on the compiled loops (:mod:`.compiled`), Caffe's windows and tie rule; the
+    autograd node keeps one byte per output (the winner inside its window), not ATen's int64
+    index nor the bottom."""
+
+    @staticmethod
+    def forward(ctx, x, k, s, p, out):
+        n, c, h, w = x.shape
+        kern = compiled.kernels()
+        _, _, nq = kern["pool_geometry"](out[0], out[1], k[0], k[1], s[0], s[1])
+        wide = k[0] * k[1] > 255
+        none = np.int32(-1) if wide else np.uint8(255)
+        y = x.new_empty((n, c) + tuple(out))
+        m = torch.empty((n * c, nq), dtype=torch.int32 if wide else torch.uint8)
+        compiled.split(kern["max_pool_fwd"], n * c, y.numel() * k[0] * k[1],
+                          x.detach().view(n * c, h, w).numpy(), y.view(n * c, *out).numpy(),
+                          m.numpy(), k[0], k[1], s[0], s[1], p[0], p[1],
+                          compiled.typed(x, -_FLT_MAX), none)
+        ctx.save_for_backward(m)
+        ctx.geometry = (k, s, p, none, (n, c, h, w))
+        return y
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gy):
+        (m,) = ctx.saved_tensors
+        k, s, p, none, (n, c, h, w) = ctx.geometry
+        gy = gy.contiguous()
+        gx = gy.new_empty((n, c, h, w))
+        compiled.split(compiled.kernels()["max_pool_bwd"], n * c, gy.numel() * k[0] * k[1],
+                          gy.view(n * c, *gy.shape[2:]).numpy(), m.numpy(),
+                          gx.view(n * c, h, w).numpy(), k[0], k[1], s[0], s[1], p[0], p[1], none)
+        return gx, None, None, None, None
+
+
 @register("Pooling")
 class PoolingLayer(Layer):
     NUM_TOP = (1, 2)
     # False forces the explicit-padding path (tests compare the two).
     use_torch_kernels = True
+    # MAX on the compiled loops where they apply (NCHW float32/64 on the CPU, no mask top);
+    # False keeps the torch kernels (tests compare them).
+    use_compiled_kernels = True
 
     def setup(self, bottom_shapes):
         pp = self.param.pooling_param
@@ -169,6 +209,8 @@ class PoolingLayer(Layer):
         k, s, p = plan["k"], plan["s"], plan["p"]
         want_mask = self.want_mask
         if self.method == MAX:
+            if not want_mask and self.use_compiled_kernels and compiled.usable(x):
+                return _CaffeMaxPool.apply(x, k, s, p, plan["out"])
             if plan["torch"] is not None:
                 res = F.max_pool2d(x, k, s, p, ceil_mode=plan["torch"], return_indices=want_mask)
                 if not want_mask:
