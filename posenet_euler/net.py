@@ -8,6 +8,7 @@ sums the gradients), and each parameter receives its ParamSpec's lr_mult / decay
 from __future__ import annotations
 
 import copy
+import time
 from collections import OrderedDict
 from pathlib import Path
 from typing import Iterable, Mapping
@@ -279,6 +280,13 @@ class Net(nn.Module):
     # -- running ---------------------------------------------------------------------------------
     def forward(self, **inputs) -> "OrderedDict[str, torch.Tensor]":
         """Run every layer once; returns the output blobs (those no layer consumes)."""
+        return self.run_layers(inputs)
+
+    def run_layers(self, inputs: Mapping, times: "dict[str, float] | None" = None
+                   ) -> "OrderedDict[str, torch.Tensor]":
+        """The body of :meth:`forward` (Caffe's Net::ForwardFromTo over every layer). With
+        ``times``, each layer's seconds are added to ``times[name]`` (``posenet-euler time``
+        measures this same loop), the device synchronised around each layer."""
         dev, dtype = self.device(), self.dtype()
         unknown = set(inputs) - set(self.inputs)
         if unknown:
@@ -288,8 +296,13 @@ class Net(nn.Module):
         self.blobs, self.loss = OrderedDict(), None
         blobs: "OrderedDict[str, torch.Tensor]" = OrderedDict()
         loss = None
+        sync = dev.type == "cuda" and times is not None
         for idx, layer in enumerate(self.layer_list):
             lp_name = self._layer_names[idx]
+            if times is not None:
+                if sync:
+                    torch.cuda.synchronize(dev)
+                t0 = time.perf_counter()
             if idx in self._input_layers:
                 tops = [layer.value(t, inputs.get(t), dev, dtype) for t in self.top_names[lp_name]]
             else:
@@ -304,6 +317,10 @@ class Net(nn.Module):
                     tops = [t.to(dev, non_blocking=True) for t in tops]
                     if dtype != torch.float32:
                         tops = [t.to(dtype) for t in tops]
+            if times is not None:
+                if sync:
+                    torch.cuda.synchronize(dev)
+                times[lp_name] += time.perf_counter() - t0
             for name, t, w in zip(self.top_names[lp_name], tops, self._loss_weights[idx]):
                 blobs[name] = t
                 if w:

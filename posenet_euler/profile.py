@@ -15,45 +15,39 @@ def _sync(dev: torch.device) -> None:
 
 
 def timed_forward(net: Net, inputs: dict, times: "OrderedDict[str, float]") -> None:
-    """One forward pass, layer by layer, adding each layer's seconds to ``times``."""
-    dev, dtype = net.device(), net.dtype()
-    blobs = OrderedDict()
-    loss = None
-    for idx, (name, layer) in enumerate(zip(net.layer_names, net.layers)):
-        _sync(dev)
-        t0 = time.perf_counter()
-        if idx in net._input_layers:
-            tops = [layer.value(t, inputs.get(t), dev, dtype) for t in net.top_names[name]]
-        else:
-            tops = layer(*[blobs[b] for b in net.bottom_names[name]])
-            if isinstance(tops, torch.Tensor):
-                tops = (tops,)
-            if layer.IS_DATA_SOURCE:
-                tops = [t.to(dev) for t in tops]
-        _sync(dev)
-        times[name] += time.perf_counter() - t0
-        for top, t, w in zip(net.top_names[name], tops, net._loss_weights[idx]):
-            blobs[top] = t
-            if w:
-                loss = w * t.sum() if loss is None else loss + w * t.sum()
-    net.blobs, net.loss = blobs, loss
+    """One forward pass (``Net.forward``'s own loop), adding each layer's seconds to ``times``."""
+    net.run_layers(inputs, times)
 
 
-def layer_backward_times(net: Net, times: "OrderedDict[str, float]") -> None:
-    """Each layer's backward alone: its forward is replayed on detached bottoms, then timed grad."""
+def bottoms_needing_diffs(net: Net) -> "dict[str, list[bool]]":
+    """Per layer, which bottoms the last pass backpropagated into (as Caffe's
+    bottom_need_backward): those computed from learnable parameters or inputs with gradients,
+    unless ``propagate_down`` cut them."""
+    out = {}
+    for idx, name in enumerate(net.layer_names):
+        out[name] = [b in net.blobs and net.blobs[b].requires_grad and not det
+                     for b, det in zip(net.bottom_names[name], net._detach[idx])]
+    return out
+
+
+def layer_backward_times(net: Net, times: "OrderedDict[str, float]",
+                         needs: "dict[str, list[bool]] | None" = None) -> None:
+    """Each layer's backward alone: its forward is replayed on detached bottoms, then timed grad
+    with respect to the bottoms that need diffs (``needs``; all when None) and its parameters."""
     dev = net.device()
     names, layers = net.layer_names, net.layers       # each access copies: hoisted, O(n) not O(n^2)
     for idx in reversed(range(len(layers))):
         name, layer = names[idx], layers[idx]
         if idx in net._input_layers or layer.IS_DATA_SOURCE:
             continue
-        bottoms = [net.blobs_before[name][i].detach().requires_grad_(True)
-                   for i in range(len(net.bottom_names[name]))]
+        want = needs[name] if needs is not None else [True] * len(net.bottom_names[name])
+        bottoms = [net.blobs_before[name][i].detach().requires_grad_(w)
+                   for i, w in enumerate(want)]
         tops = layer(*bottoms)
         if isinstance(tops, torch.Tensor):
             tops = (tops,)
         outs = [t for t in tops if t.requires_grad]
-        wrt = [b for b in bottoms] + [p for p in layer.blobs if p.requires_grad]
+        wrt = [b for b in bottoms if b.requires_grad] + [p for p in layer.blobs if p.requires_grad]
         if not outs or not wrt:
             continue
         grads = [torch.ones_like(t) for t in outs]
@@ -107,9 +101,13 @@ def benchmark(net: Net, iterations: int = 10, inputs: dict | None = None, warmup
         bwd_total += t2 - t1
         iters.append(t2 - t0)
         net.zero_grad(set_to_none=True)
+    # The replay holds one set of bottoms; the timed pass's blobs go first (two full sets of
+    # activations made the command's peak memory 1.7x a training step's at batch 64).
+    needs = bottoms_needing_diffs(net)
+    net.blobs, net.loss = OrderedDict(), None
     _capture_bottoms(net, inputs)
     for _ in range(iterations):
-        layer_backward_times(net, bwd)
+        layer_backward_times(net, bwd, needs)
     del net.blobs_before
     n = float(iterations)
     by_name = net.layer_dict

@@ -64,3 +64,17 @@ def test_time_command_with_fast_paths_and_without_compile(tmp_path, capsys, logb
     assert "conv\tbackward:" in out and "Average Forward-Backward:" in out
     assert main(["time", "--model", str(model), "--compile"]) == 2
     assert "no per-layer times" in capsys.readouterr().err
+
+
+def test_layer_backward_replay_skips_bottoms_caffe_does_not_backpropagate_into():
+    """As Caffe's bottom_need_backward: no diff for the data blob or the labels, so the replay of
+    the first convolution times its weight gradient only; the timed pass's blobs are released
+    before the replay holds its own set."""
+    from posenet_euler.profile import bottoms_needing_diffs
+
+    net = Net(NET)
+    benchmark(net, iterations=1, inputs={})
+    assert net.blobs == {}
+    net.forward()
+    needs = bottoms_needing_diffs(net)
+    assert needs["conv"] == [False] and needs["relu"] == [True] and needs["loss"] == [True, False]
