@@ -318,6 +318,44 @@ def test_in_place_relu_gives_the_same_results_and_is_used(monkeypatch):
         assert torch.equal(g, p.grad)
 
 
+def test_in_place_relu_under_no_grad_overwrites_only_fresh_layer_outputs():
+    """Inference: a convolution's own top is overwritten (no second blob-sized tensor), with the
+    same outputs as out of place; the caller's input tensor never is, nor a top that a view
+    still shares."""
+    proto = """
+    layer { name: "in" type: "Input" top: "x" input_param { shape { dim: 1 dim: 2 dim: 5 dim: 5 } } }
+    layer { name: "r0" type: "ReLU" bottom: "x" top: "x" }
+    layer { name: "c" type: "Convolution" bottom: "x" top: "c"
+            convolution_param { num_output: 3 kernel_size: 3 weight_filler { type: "gaussian" std: 1 } } }
+    layer { name: "r1" type: "ReLU" bottom: "c" top: "c" }
+    layer { name: "d" type: "Convolution" bottom: "c" top: "d"
+            convolution_param { num_output: 2 kernel_size: 1 weight_filler { type: "gaussian" std: 1 } } }
+    layer { name: "f" type: "Flatten" bottom: "d" top: "f" }
+    layer { name: "r2" type: "ReLU" bottom: "d" top: "d" }
+    """
+    x = torch.randn(1, 2, 5, 5, generator=torch.Generator().manual_seed(4))
+    x0 = x.clone()
+    net = Net(proto, phase="TEST", seed=1)
+    seen = {}
+    for name in ("c", "d"):
+        net.layer_dict[name].register_forward_hook(
+            lambda mod, inp, out, name=name: seen.__setitem__(name, out.data_ptr()))
+    with torch.no_grad():
+        out = {k: v.clone() for k, v in net.forward(x=x).items()}
+        blobs = dict(net.blobs)
+    assert torch.equal(x, x0)                                   # the caller's tensor is intact
+    assert blobs["c"].data_ptr() == seen["c"]                   # r1 overwrote the conv's top
+    assert blobs["d"].data_ptr() != seen["d"]                   # "f" views d: r2 made a new one
+    neuron.ReLULayer.allow_inplace = False
+    try:
+        with torch.no_grad():
+            ref = net.forward(x=x)
+    finally:
+        neuron.ReLULayer.allow_inplace = True
+    for k in out:
+        assert torch.equal(out[k], ref[k])
+
+
 def test_in_place_relu_never_overwrites_a_blob_another_layer_kept():
     # pool_a reads the convolution's output before the in-place ReLU and keeps it for its backward:
     # the ReLU must not overwrite it (the gradient through pool_a needs the pre-ReLU values).

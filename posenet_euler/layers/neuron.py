@@ -4,8 +4,9 @@ The forward formulas are written so that autograd yields Caffe's backward, inclu
 kinks: ReLU/PReLU pass the negative slope at x == 0 (Caffe tests ``x > 0``), AbsVal passes 0 there.
 None of these modify their bottom, so in-place use (top named like the bottom) is safe for autograd --
 with one exception that cannot be observed: an in-place ReLU whose bottom is, right now, the fresh
-output of a convolution (see ``ReLULayer.forward``) overwrites it, as Caffe does and as hand-written
-PyTorch does with ``relu(inplace=True)``; that saves a blob-sized allocation and write per ReLU.
+output of a convolution (see ``ReLULayer.forward``; under ``no_grad`` also of an inner product)
+overwrites it, as Caffe does and as hand-written PyTorch does with ``relu(inplace=True)``; that
+saves a blob-sized allocation and write per ReLU.
 """
 from __future__ import annotations
 
@@ -46,7 +47,16 @@ class ReLULayer(_Neuron):
         # (inductor fuses it anyway).
         if not (self.allow_inplace and self.in_place and self.negative_slope == 0.0):
             return False
-        if not (torch.is_grad_enabled() and x.requires_grad) or torch.compiler.is_compiling():
+        if torch.compiler.is_compiling():
+            return False
+        if not torch.is_grad_enabled():
+            # Inference: nothing is recorded, so a convolution's or inner product's own top of
+            # this pass (they mark it; never a caller's tensor or a view) may be overwritten,
+            # which saved a blob-sized allocation and pass per ReLU at batch 1.
+            use_count = getattr(x, "_use_count", None)
+            return (getattr(x, "_posenet_fresh", False) and use_count is not None
+                    and use_count() == 1)
+        if not x.requires_grad:
             return False
         if type(x.grad_fn).__name__ not in _FRESH_OUTPUT_NODES:
             return False

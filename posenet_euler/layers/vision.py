@@ -138,6 +138,8 @@ class _ConvBase(_Weighted):
                                       self.dilation, self.group)
         if self.axis != 1:
             y = y.reshape(tuple(lead) + tuple(y.shape[1:]))
+        if not torch.is_grad_enabled():
+            y._posenet_fresh = True     # an in-place ReLU may overwrite it (neuron.ReLULayer)
         return y
 
     def forward(self, *bottoms):
@@ -188,5 +190,7 @@ class InnerProductLayer(_Weighted):
                              f"expect {self.K}")
         x2 = x.reshape(-1, k)
         w = self.weight.t() if self.transpose else self.weight
-        y = F.linear(x2, w, self.bias)
-        return y.reshape(lead + (self.num_output,))
+        y = F.linear(x2, w, self.bias).reshape(lead + (self.num_output,))
+        if not torch.is_grad_enabled():
+            y._posenet_fresh = True     # an in-place ReLU may overwrite it (neuron.ReLULayer)
+        return y
