@@ -30,26 +30,18 @@ def bottoms_needing_diffs(net: Net) -> "dict[str, list[bool]]":
     return out
 
 
-def layer_backward_times(net: Net, times: "OrderedDict[str, float]",
-                         needs: "dict[str, list[bool]] | None" = None) -> None:
-    """Each layer's backward alone: its forward is replayed on detached bottoms, then timed grad
-    with respect to the bottoms that need diffs (``needs``; all when None) and its parameters."""
-    dev = net.device()
-    names, layers = net.layer_names, net.layers       # each access copies: hoisted, O(n) not O(n^2)
-    for idx in reversed(range(len(layers))):
-        name, layer = names[idx], layers[idx]
-        if idx in net._input_layers or layer.IS_DATA_SOURCE:
-            continue
-        want = needs[name] if needs is not None else [True] * len(net.bottom_names[name])
-        bottoms = [net.blobs_before[name][i].detach().requires_grad_(w)
-                   for i, w in enumerate(want)]
-        tops = layer(*bottoms)
-        if isinstance(tops, torch.Tensor):
-            tops = (tops,)
+def _time_layer_backward(name: str, layer, dev, bottoms: list, want: list[bool], repeats: int,
+                         times: "OrderedDict[str, float]") -> None:
+    """The layer's forward replayed on detached copies of ``bottoms`` (gradients into those in
+    ``want`` and into its parameters), then its backward alone, timed ``repeats`` times."""
+    for _ in range(repeats):
+        leaves = [b.detach().requires_grad_(w) for b, w in zip(bottoms, want)]
+        tops = layer(*leaves)
+        tops = (tops,) if isinstance(tops, torch.Tensor) else tops
         outs = [t for t in tops if t.requires_grad]
-        wrt = [b for b in bottoms if b.requires_grad] + [p for p in layer.blobs if p.requires_grad]
+        wrt = [b for b in leaves if b.requires_grad] + [p for p in layer.blobs if p.requires_grad]
         if not outs or not wrt:
-            continue
+            return
         grads = [torch.ones_like(t) for t in outs]
         _sync(dev)
         t0 = time.perf_counter()
@@ -58,23 +50,39 @@ def layer_backward_times(net: Net, times: "OrderedDict[str, float]",
         times[name] += time.perf_counter() - t0
 
 
-def _capture_bottoms(net: Net, inputs: dict) -> None:
-    """Forward once, keeping every layer's bottom values (in-place tops overwrite net.blobs)."""
+def layer_backward_times(net: Net, inputs: dict, times: "OrderedDict[str, float]",
+                         needs: "dict[str, list[bool]] | None" = None, repeats: int = 1) -> None:
+    """Each layer's backward alone (Caffe times each Layer::Backward): one forward without
+    autograd, and before each layer runs, its backward replayed ``repeats`` times on its bottoms
+    (``needs``: which bottoms get diffs; all when None). A blob is released after its last
+    reader, so the replay holds about one layer's activations, not the whole net's."""
     dev, dtype = net.device(), net.dtype()
-    blobs, saved = {}, {}
+    names, layers = net.layer_names, net.layers       # each access copies: hoisted, O(n) not O(n^2)
+    last = {}
+    for idx, name in enumerate(names):
+        for b in net.bottom_names[name]:
+            last[b] = idx
+    blobs: dict = {}
     with torch.no_grad():
-        for idx, (name, layer) in enumerate(zip(net.layer_names, net.layers)):
-            saved[name] = [blobs[b] for b in net.bottom_names[name]]
+        for idx, (name, layer) in enumerate(zip(names, layers)):
+            bottoms = [blobs[b] for b in net.bottom_names[name]]
             if idx in net._input_layers:
                 tops = [layer.value(t, inputs.get(t), dev, dtype) for t in net.top_names[name]]
             else:
-                tops = layer(*saved[name])
+                if not layer.IS_DATA_SOURCE:
+                    want = needs[name] if needs is not None else [True] * len(bottoms)
+                    with torch.enable_grad():
+                        _time_layer_backward(name, layer, dev, bottoms, want, repeats, times)
+                tops = layer(*bottoms)
                 tops = (tops,) if isinstance(tops, torch.Tensor) else tops
                 if layer.IS_DATA_SOURCE:
                     tops = [t.to(dev) for t in tops]
+            del bottoms
+            for b in set(net.bottom_names[name]):
+                if last.get(b) == idx and b not in net.top_names[name]:
+                    blobs.pop(b, None)
             for top, t in zip(net.top_names[name], tops):
                 blobs[top] = t
-    net.blobs_before = saved
 
 
 def benchmark(net: Net, iterations: int = 10, inputs: dict | None = None, warmup: int = 1) -> dict:
@@ -101,14 +109,12 @@ def benchmark(net: Net, iterations: int = 10, inputs: dict | None = None, warmup
         bwd_total += t2 - t1
         iters.append(t2 - t0)
         net.zero_grad(set_to_none=True)
-    # The replay holds one set of bottoms; the timed pass's blobs go first (two full sets of
-    # activations made the command's peak memory 1.7x a training step's at batch 64).
+    # The timed pass's blobs go before the replay, which holds about one layer's (holding both
+    # sets of activations made the command's peak RSS 5,682 MiB at batch 64, a training step
+    # 3,362 MiB).
     needs = bottoms_needing_diffs(net)
     net.blobs, net.loss = OrderedDict(), None
-    _capture_bottoms(net, inputs)
-    for _ in range(iterations):
-        layer_backward_times(net, bwd, needs)
-    del net.blobs_before
+    layer_backward_times(net, inputs, bwd, needs, iterations)
     n = float(iterations)
     by_name = net.layer_dict
     return {
