@@ -27,6 +27,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    if argv is None:    # this process is the command (tests pass argv): reuse freed memory
+        from .malloc import keep_freed_memory
+        keep_freed_memory()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
