@@ -7,7 +7,7 @@
 #   make reproduce SCENE=fire   LMDB -> Euler net and quaternion baseline -> eval
 #   make table1             the paper's Table 1 beside every run found in runs/
 #   make sweep              β / w2 sensitivity of both losses (small nets)
-#   make bench              benchmarks -> bench/results.json
+#   make bench [ARGS=--compile]  benchmarks -> bench/results.json (~13 min on 2 cores)
 # TORCH picks the PyTorch build: on a CUDA machine, e.g.
 #   make install TORCH="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu128"
 
@@ -98,7 +98,7 @@ sweep: $(STAMP) synth
 	    --betas $(SWEEP_BETAS) --w2 $(SWEEP_W2) $(GPUFLAG)
 
 bench: $(STAMP)
-	$(PY) bench/run.py
+	$(PY) bench/run.py $(ARGS)
 
 clean:
 	rm -rf build *.egg-info .pytest_cache

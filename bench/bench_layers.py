@@ -1,8 +1,9 @@
 """Per-layer forward/backward times of the full net: what ``posenet-euler time`` reports.
 
 The same code path as the command (``posenet_euler.profile.benchmark``, random Input blobs) on the
-train_val net with an Input layer at batch 8, TRAIN phase.  Layer backward times are measured one
-layer at a time (each replayed on saved bottoms), so their sum exceeds the whole backward pass.
+train_val net with an Input layer (``make bench``: batch 64), TRAIN phase. Layer backward times
+are measured one layer at a time (each replayed on its bottoms), so their sum exceeds the whole
+backward pass.
 
 ``python bench/bench_layers.py [--batch 8] [--iterations 2] [--top 10]`` prints JSON.
 """
@@ -19,6 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import torch  # noqa: E402
 
 import netdefs  # noqa: E402
+from posenet_euler.malloc import keep_freed_memory  # noqa: E402
 from posenet_euler.net import Net  # noqa: E402
 from posenet_euler.profile import benchmark  # noqa: E402
 
@@ -64,6 +66,7 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, default=2)
     p.add_argument("--top", type=int, default=10)
     a = p.parse_args(argv)
+    keep_freed_memory()   # as the posenet-euler command does
     print(json.dumps(run(a.batch, a.iterations, a.top)))
     return 0
 

@@ -36,6 +36,7 @@ import netdefs  # noqa: E402
 from handwritten_googlenet import PoseNetEulerGoogLeNet  # noqa: E402
 from posenet_euler import log  # noqa: E402
 from posenet_euler.fastpath import FastPath  # noqa: E402
+from posenet_euler.malloc import keep_freed_memory  # noqa: E402
 from posenet_euler.net import Net  # noqa: E402
 
 # A small rate keeps 20+ iterations from random init finite (a diverging net would time NaN
@@ -305,6 +306,7 @@ def main(argv=None) -> int:
                    help="also time the hand-written model under each fast path")
     p.add_argument("--json", help="also write the result here")
     a = p.parse_args(argv)
+    keep_freed_memory()   # as the posenet-euler command does (both models share the process)
     res = {"batch": a.batch, "size": a.size, "device": a.device, "torch": torch.__version__,
            "threads": torch.get_num_threads()}
     if a.baseline:

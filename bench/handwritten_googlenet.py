@@ -110,8 +110,9 @@ class PoseNetEulerGoogLeNet(nn.Module):
         self.head2 = PoseHead(528)
         self.head3 = PoseHead(1024, fc=2048, drop=0.5, reduce=False)
 
-    def forward(self, data, label):
-        """Returns ({loss name: value}, total weighted loss), as the prototxt's six loss tops."""
+    def heads(self, data):
+        """The three heads' (xyz, rot) predictions: what deploy.prototxt outputs
+        (cls{1,2,3}_fc_xyz, cls{1,2,3}_fc_rot)."""
         mp = lambda x: F.max_pool2d(x, 3, 2, ceil_mode=True)  # noqa: E731
         x = self.norm(mp(self.conv1(data)))
         x = mp(self.norm(self.conv2(self.conv2r(x))))
@@ -122,6 +123,11 @@ class PoseNetEulerGoogLeNet(nn.Module):
         out2 = self.head2(F.avg_pool2d(x, 5, 3, ceil_mode=True))
         x = self.inc["5b"](self.inc["5a"](mp(self.inc["4e"](x))))
         out3 = self.head3(F.avg_pool2d(x, 7, 1, ceil_mode=True))
+        return out1, out2, out3
+
+    def forward(self, data, label):
+        """Returns ({loss name: value}, total weighted loss), as the prototxt's six loss tops."""
+        out1, out2, out3 = self.heads(data)
         lxyz, lrot = label[:, :3], label[:, 3:]
         losses = {}
         for k, (pxyz, prot) in zip("123", (out1, out2, out3)):

@@ -1,12 +1,15 @@
-"""``make bench``: every performance figure of the project, into bench/results.json and a table.
+"""``make bench``: every CPU performance figure of the project, into bench/results.json and a table.
 
 Each part runs in its own subprocess (own memory peak, own torch state, a timeout) within one
-overall budget (default 600 s); a part that does not fit is recorded as skipped, never guessed.
+overall budget (default 840 s); a part that does not fit is recorded as skipped, never guessed.
 results.json is rewritten atomically after every part, so an interrupted run keeps what it measured.
 
-Parts, most important first: training throughput ours vs hand-written (+ equality check), per-layer
-times (``posenet-euler time``), memory (LMDB build at 1,000 / 4,000 frames, training peak), data
-pipeline (bench/bench_data.py), fast paths (channels_last, CPU bf16), torch.compile.
+Parts, most important first: forward + backward of the full net at batch 8 and 64 with peak memory,
+ours and the hand-written module, each in a fresh process (bench/bench_step.py); the training
+iteration ours vs hand-written with the equality check (bench_train.py); deploy latency at batch 1
+(bench_infer.py); per-layer times at batch 64 (``posenet-euler time``'s code); start-up costs;
+LMDB build memory; the data pipeline; the fast paths; torch.compile only with ``--compile``.
+Caffe's figures are a reference measured elsewhere (bench/report.py): printed, never divided into.
 
 The machine is described (CPU model, cores, load average before and after each part, and the CPU
 share each part actually got): on a shared machine, throughput scales with that share.
@@ -25,25 +28,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from report import CAFFE_REFERENCE, GOALS, summary, table
+
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 RESULTS = HERE / "results.json"
-
-CAFFE_REFERENCE = {
-    "images_per_s": 4.0,
-    "seconds_per_iteration_batch8": 2.0,
-    "what": "forward + backward of the PoseNet-Euler GoogLeNet at batch 8, 224x224 (caffe time)",
-    "source": "measured by the project on this machine type, Caffe 1.0 CPU OpenBLAS",
-}
-HANDWRITTEN_REFERENCE = {
-    "images_per_s": 5.0,
-    "what": "a hand-written PyTorch GoogLeNet, forward + backward at batch 8",
-    "source": "measured by the project on this machine type (earlier, outside this benchmark)",
-}
-GOALS = {"cpu_images_per_s": 6.0, "cpu_vs_caffe": 1.5, "ours_vs_handwritten": 0.97,
-         "gpu_h100_amp_images_per_s": 4000.0, "lmdb_build_images_per_s": 150.0,
-         "data_layer_images_per_s": 1000.0, "data_layer_vs_raw_read": 0.5}
-
 
 def _cpu_model() -> str:
     try:
@@ -154,127 +143,14 @@ def write(results: dict, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def _get(d, *keys, default=None):
-    for k in keys:
-        if not isinstance(d, dict) or k not in d:
-            return default
-        d = d[k]
-    return d
-
-
-def summary(res: dict) -> dict:
-    base = _get(res, "train", "baseline")
-    out: dict = {}
-    if base:
-        ours, hand = base["ours"]["images_per_s"], base["handwritten"]["images_per_s"]
-        out["cpu_ours_images_per_s"] = ours
-        out["cpu_handwritten_images_per_s"] = hand
-        out["ours_vs_handwritten"] = base["ratio_ours_vs_handwritten"]
-        out["ours_vs_handwritten_same_kernels"] = base.get("ratio_ours_vs_handwritten_same_kernels")
-        out["ours_vs_caffe_reference"] = round(ours / CAFFE_REFERENCE["images_per_s"], 3)
-        out["goal_ours_vs_handwritten_met"] = base["ratio_ours_vs_handwritten"] >= GOALS[
-            "ours_vs_handwritten"]
-        out["goal_cpu_6_images_per_s_met"] = ours >= GOALS["cpu_images_per_s"]
-    fast = {}
-    for key in ("fastpaths", "compile"):
-        for name, v in (_get(res, key, "fastpaths") or {}).items():
-            if name != "fp32" and isinstance(v, dict) and "speedup_vs_fp32" in v:
-                fast[name] = {"images_per_s": v["images_per_s"],
-                              "speedup_vs_fp32": v["speedup_vs_fp32"],
-                              "speedup_vs_fp32_of_min": v.get("speedup_vs_fp32_of_min"),
-                              "losses_max_rel_diff": _get(v, "vs_fp32", "losses_max_rel_diff")}
-    if fast:
-        out["fast_paths"] = fast
-    data = res.get("data", {})
-    if data.get("status") == "ok":
-        for key in ("lmdb_build_images_per_s", "data_layer_images_per_s", "data_layer_vs_raw_read"):
-            out[key] = data[key]
-            out[f"goal_{key}_met"] = data[key] >= GOALS[key]
-    return out
-
-
-def table(res: dict) -> str:
-    rows = []
-    m = res["machine"]
-    rows.append(f"machine: {m['cpu_model']}, {m['logical_cpus']} logical CPUs, torch {m['torch']} "
-                f"({m['torch_threads']} threads), {res['date']}")
-    c0, c1 = res.get("calibration_start", {}), res.get("calibration_end", {})
-    rows.append(f"GEMM GFLOP/s at start / end: {c0.get('gemm_gflops')} / {c1.get('gemm_gflops')} "
-                f"(load {c0.get('loadavg_1min')} / {c1.get('loadavg_1min')})")
-    if res.get("warning"):
-        rows.append(f"WARNING: {res['warning']}")
-    base = _get(res, "train", "baseline")
-    if base:
-        share = _get(res, "train", "_run", "cpu_share")
-        rows.append(f"training iteration, batch {res['train']['batch']} 224x224 (fwd+bwd+SGD), CPU "
-                    f"share got {share}:")
-        for k in ("ours", "handwritten", "handwritten_project_lrn"):
-            if k not in base:
-                continue
-            rows.append(f"  {base[k]['label']:<44} {base[k]['images_per_s']:>7.2f} images/s "
-                        f"(median {base[k]['median_s']:.2f} s/iter)")
-        rows.append(f"  {'Caffe 1.0 CPU OpenBLAS (reference, fwd+bwd)':<44} "
-                    f"{CAFFE_REFERENCE['images_per_s']:>7.2f} images/s")
-        rows.append(f"  ours / hand-written = {base['ratio_ours_vs_handwritten']:.3f} (goal >= "
-                    f"{GOALS['ours_vs_handwritten']}; same kernels: "
-                    f"{base.get('ratio_ours_vs_handwritten_same_kernels')}); ours / Caffe = "
-                    f"{base['ours']['images_per_s'] / CAFFE_REFERENCE['images_per_s']:.2f} "
-                    f"(goal >= {GOALS['cpu_vs_caffe']})")
-        eq = base["equality_check"]
-        rows.append(f"  equality: losses rel {eq['float32_losses_max_rel_diff']:.1e} (fp32), grads "
-                    f"rel {eq['float64_grads_max_rel_diff']:.1e} (fp64) <= {eq['tolerance']}")
-    for key in ("fastpaths", "compile"):
-        fps = _get(res, key, "fastpaths")
-        if fps:
-            for name, v in fps.items():
-                extra = ""
-                if "speedup_vs_fp32" in v:
-                    d = _get(v, "vs_fp32", "losses_max_rel_diff")
-                    extra = (f"  x{v['speedup_vs_fp32']:.2f} vs fp32 (fastest iterations: "
-                             f"x{v.get('speedup_vs_fp32_of_min', 0):.2f})") + (
-                        f", losses rel diff {d:.1e}" if d is not None else "")
-                rows.append(f"  {v['label']:<44} {v['images_per_s']:>7.2f} images/s{extra}")
-        elif key in res:
-            rows.append(f"  {key}: {res[key].get('status')}")
-    lay = res.get("layers", {})
-    if lay.get("top_layers"):
-        rows.append(f"slowest layers (posenet-euler time, batch {lay['batch']}; fwd+bwd "
-                    f"{lay['forward_backward_ms']:.0f} ms):")
-        for l in lay["top_layers"]:
-            rows.append(f"  {l['name']:<28} {l['type']:<12} fwd {l['forward_ms']:>8.1f} ms  bwd "
-                        f"{l['backward_ms']:>8.1f} ms  ({100 * l['share_of_layer_sum']:.1f}%)")
-    mem = res.get("memory", {})
-    if _get(mem, "lmdb_build", "runs"):
-        for r in mem["lmdb_build"]["runs"]:
-            rows.append(f"LMDB build {r['frames']:>5} frames: writer peak RSS "
-                        f"{r['writer_peak_rss_mib']} MiB (own {r.get('writer_peak_anon_mib')}, "
-                        f"LMDB pages mapped {r.get('writer_peak_file_mapped_mib')}), worker "
-                        f"{r['worker_peak_rss_mib']} MiB")
-        lb = mem["lmdb_build"]
-        rows.append(f"  growth: writer's own memory {lb.get('writer_anon_growth_mib')} MiB (frame "
-                    f"list {lb.get('scene_list_growth_mib')} MiB), RSS {lb.get('writer_growth_mib')}"
-                    f" MiB, workers {lb.get('worker_growth_mib')} MiB -> flat: {lb.get('flat')}")
-    if _get(mem, "training"):
-        t = mem["training"]
-        rows.append(f"training peak RSS, batch {t['ours']['batch']}: ours {t['ours']['peak_rss_mib']}"
-                    f" MiB, hand-written {t['handwritten']['peak_rss_mib']} MiB")
-    data = res.get("data", {})
-    if data.get("status") == "ok":
-        keys = [k for k in data if k.endswith("images_per_s") or k.startswith("data_wait")
-                or k == "data_layer_vs_raw_read"]
-        rows.append("data: " + ", ".join(f"{k} {data[k]}" for k in keys))
-    else:
-        rows.append(f"data: {data.get('status', 'not run')}")
-    return "\n".join(rows)
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--budget", type=float, default=600.0, help="seconds for everything (600)")
-    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--budget", type=float, default=840.0, help="seconds for everything (840)")
+    p.add_argument("--batch", type=int, default=8, help="training-iteration batch (8)")
+    p.add_argument("--batches", default="8,64", help="forward + backward batches (8,64)")
     p.add_argument("--iters", type=int, default=5, help="timed iterations per runner (5)")
     p.add_argument("--warmup", type=int, default=2)
-    p.add_argument("--skip-compile", action="store_true")
+    p.add_argument("--compile", action="store_true", help="also time torch.compile (~5 min cold)")
     p.add_argument("--skip-data", action="store_true")
     p.add_argument("--quick", action="store_true", help="fewer iterations, tiny memory runs")
     p.add_argument("--out", default=str(RESULTS))
@@ -285,8 +161,8 @@ def main(argv=None) -> int:
     iters, warm = (2, 1) if a.quick else (a.iters, a.warmup)
     out = Path(a.out)
     res = {"date": _dt.datetime.now().isoformat(timespec="seconds"), "machine": machine(),
-           "caffe_reference": CAFFE_REFERENCE, "handwritten_reference": HANDWRITTEN_REFERENCE,
-           "goals": GOALS, "budget_s": a.budget, "calibration_start": calibrate()}
+           "caffe_reference": CAFFE_REFERENCE, "goals": GOALS, "budget_s": a.budget,
+           "calibration_start": calibrate()}
     if res["calibration_start"]["loadavg_1min"] > (os.cpu_count() or 1) + 0.5:
         res["warning"] = ("the machine was busy when the run started (1-min load average "
                           f"{res['calibration_start']['loadavg_1min']} on {os.cpu_count()} CPUs): "
@@ -298,57 +174,54 @@ def main(argv=None) -> int:
     write(res, out)
     bt = str(HERE / "bench_train.py")
 
-    def step(key, cmd, cap, reserve, json_file=None):
+    def step(key, cmd, cap, reserve, json_file=None, into=None):
         t = min(cap, left(reserve))
+        target = res if into is None else into
         if t < 20:
-            res[key] = {"status": "skipped: time budget"}
+            target[key] = {"status": "skipped: time budget"}
         else:
             print(f"[bench] {key} (up to {t:.0f} s) ...", flush=True)
-            res[key] = part(cmd, t, json_file)
-            print(f"[bench] {key}: {res[key].get('status')} in {res[key]['_run']['wall_s']} s "
-                  f"(CPU share {res[key]['_run']['cpu_share']})", flush=True)
+            target[key] = part(cmd, t, json_file)
+            print(f"[bench] {key}: {target[key].get('status')} in {target[key]['_run']['wall_s']} s "
+                  f"(CPU share {target[key]['_run']['cpu_share']})", flush=True)
         write(res, out)
 
+    # Forward + backward with peak memory, ours and hand-written, one fresh process each.
+    res["steps"] = {}
+    for b in [int(v) for v in a.batches.split(",") if v]:
+        res["steps"][str(b)] = {}
+        n, w = (iters, warm) if b <= 16 else (max(2, iters - 2), 1)
+        for who in ("ours", "handwritten"):
+            step(who, [str(HERE / "bench_step.py"), "--model", who, "--batch", str(b), "--iters",
+                       str(n), "--warmup", str(w)], 200, 300, into=res["steps"][str(b)])
     train_cmd = [bt, "--baseline", "--batch", str(a.batch), "--iters", str(iters), "--warmup",
                  str(warm)]
     step("train", train_cmd, 260, 240)
-    # Other processes on a shared machine can take most of the cores for a minute; then the
-    # headline figure is measured once more (if the budget allows) and the run that got the
-    # larger CPU share is kept, the other recorded beside it.
-    first = res["train"]
-    if first.get("status") == "ok" and first["_run"]["cpu_share"] < 0.75 and left(330) > 60:
-        print("[bench] train: the machine was busy, measuring once more", flush=True)
-        step("train", train_cmd, 200, 330)
-        second = res["train"]
-        keep, other = ((second, first) if second.get("status") == "ok"
-                       and second["_run"]["cpu_share"] > first["_run"]["cpu_share"]
-                       else (first, second))
-        res["train"], res["train_other_run"] = keep, other
-        write(res, out)
-    step("layers", [str(HERE / "bench_layers.py"), "--batch", str(a.batch), "--iterations",
-                    "1" if a.quick else "2"], 90, 180)
+    step("infer", [str(HERE / "bench_infer.py")] + (["--frames", "10", "--warmup", "2"]
+                                                     if a.quick else []), 150, 200)
+    step("layers", [str(HERE / "bench_layers.py"), "--batch", "8" if a.quick else "64",
+                    "--iterations", "1"], 150, 170)
+    step("startup", [str(HERE / "bench_startup.py"), "--batch", str(a.batch)], 120, 150)
     frames = "100,400" if a.quick else "1000,4000"
-    step("memory", [str(HERE / "bench_memory.py"), "--frames", frames, "--train", "--batch",
-                    str(a.batch)], 150, 120)
+    step("memory", [str(HERE / "bench_memory.py"), "--frames", frames], 120, 120)
     data_script = HERE / "bench_data.py"
     if a.skip_data:
         res["data"] = {"status": "skipped (--skip-data)"}
-    elif not data_script.is_file():
-        res["data"] = {"status": "not available (bench/bench_data.py missing)"}
     else:
         with tempfile.TemporaryDirectory() as tmp:
             jf = Path(tmp) / "data.json"
             args = [str(data_script), "--json", str(jf)]
             if a.quick:
                 args += ["--images", "64", "--iters", "5"]
-            step("data", args, 150, 100, jf)
+            step("data", args, 150, 60, jf)
     step("fastpaths", [bt, "--variants", "channels_last,bf16,channels_last_bf16", "--batch",
                        str(a.batch), "--iters", str(max(2, iters - 2)), "--warmup", "1"], 200, 0)
-    if a.skip_compile:
-        res["compile"] = {"status": "skipped (--skip-compile)"}
-    else:
+    if a.compile:
         step("compile", [bt, "--variants", "compile", "--batch", str(a.batch), "--iters",
                          str(max(2, iters - 1)), "--warmup", "2"], 600, 0)
+    else:
+        res["compile"] = {"status": "not run (make bench ARGS=--compile; ~5 min with a cold "
+                                    "inductor cache)"}
     res["calibration_end"] = calibrate()
     res["summary"] = summary(res)
     res["total_s"] = round(time.perf_counter() - start, 1)

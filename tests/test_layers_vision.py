@@ -155,7 +155,8 @@ POOL_CONFIGS = [
 ]
 
 
-POOL_IMPLS = ["compiled", "torch", "padded"]   # numba loops (layers.compiled), ATen kernels, explicit padding
+# numba loops (layers.compiled), ATen kernels, explicit padding
+POOL_IMPLS = ["compiled", "torch", "padded"]
 
 
 def set_pool_impl(layer, impl: str) -> None:

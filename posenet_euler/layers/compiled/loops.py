@@ -1,7 +1,7 @@
-"""The numba loops behind :mod:`posenet_euler.layers.compiled` (imported only when a layer first needs them, so
-that numba stays optional). Module-level functions: numba caches them across processes (the
-cache key of a closure holds its dispatcher objects, which differ in every process, so closures
-recompiled on every start: 5 s before the first forward).
+"""The numba loops behind :mod:`posenet_euler.layers.compiled`, imported only when a layer first
+needs them (numba stays optional). Module-level functions, because numba caches those across
+processes: the cache key of a closure holds its dispatcher objects, which differ in every process,
+so closures recompiled on every start (5 s before the first forward).
 """
 from __future__ import annotations
 
