@@ -9,7 +9,7 @@
 #   make sweep              β / w2 sensitivity of both losses (small nets)
 #   make baselines TRAINVAL=DIR   mean pose, oracle, Euler statistics of PoseNet's 7-Scenes splits
 #   make table1-proxy TRAINVAL=DIR  Table 1 proxy: synthetic room along the real trajectories
-#   make bench              benchmarks -> bench/results.json
+#   make bench [ARGS=--compile]  benchmarks -> bench/results.json (~13 min on 2 cores)
 # TORCH picks the PyTorch build: on a CUDA machine, e.g.
 #   make install TORCH="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu128"
 
@@ -117,7 +117,7 @@ table1-proxy: $(STAMP)
 	    $(if $(PROXY_SEQ_CHECK),--seq-check $(PROXY_SEQ_CHECK))
 
 bench: $(STAMP)
-	$(PY) bench/run.py
+	$(PY) bench/run.py $(ARGS)
 
 clean:
 	rm -rf build *.egg-info .pytest_cache
