@@ -254,7 +254,7 @@ class Group:
         return False
 
     def describe(self, net) -> str:
-        from .solver.snapshot import data_layers
+        from .solver.snapshot_files import data_layers
         sizes = sorted({int(l.batch_size) for _, l in data_layers(net)
                         if getattr(l, "batch_size", None)})
         batch = (f"each rank runs the data layers' batch_size ({', '.join(map(str, sizes))}), "

@@ -87,15 +87,18 @@ def _legacy_equal(a: tuple, b: tuple) -> bool:
 class Net(nn.Module):
     """A Caffe net as an ``nn.Module``.
 
-    ``model`` is a prototxt path, prototxt text or a ``NetParameter``; ``weights`` an optional
+    ``model`` is a prototxt path, prototxt text or a parsed ``NetParameter`` (then ``source``
+    names the file it was read from, for errors; the solver passes the message it already parsed
+    and merged the NetState into, so no file is read twice); ``weights`` an optional
     ``.caffemodel`` / ``.caffemodel.h5`` loaded with :meth:`copy_from`.
     """
 
     def __init__(self, model, weights=None, phase="TEST", stages: Iterable[str] = (), level: int = 0,
-                 *, seed: int = 0, root: str | Path | None = None, rank: int = 0, world_size: int = 1):
+                 *, seed: int = 0, root: str | Path | None = None, rank: int = 0, world_size: int = 1,
+                 source: str | None = None):
         super().__init__()
-        source = _source_path(model)
-        net_param = read_net_param(model)
+        source = str(source) if source else _source_path(model)
+        net_param = read_net_param(model, source_name=source)
         self.phase = phase_name(phase)
         state = caffe_pb2.NetState()
         state.CopyFrom(net_param.state)

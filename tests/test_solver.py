@@ -323,3 +323,29 @@ def test_missing_net_file_names_both_places(tmp_path, monkeypatch):
     with pytest.raises(SolverError) as e:
         get_solver(tmp_path / "s.prototxt")
     assert "working directory" in str(e.value) and str(tmp_path / "nowhere.prototxt") in str(e.value)
+
+
+def test_each_prototxt_is_parsed_once(tmp_path, monkeypatch):
+    """The solver file once, the net file once for the train net and its test net; the nets get
+    the parsed message and still name their file."""
+    from posenet_euler.caffe import io
+    solver = make_case(tmp_path, 'base_lr: 0.1 lr_policy: "fixed" max_iter: 1 test_iter: 1 '
+                                 'test_interval: 1\n')
+    parsed = []
+    real = io.read_prototxt
+    monkeypatch.setattr(io, "read_prototxt", lambda src, *a, **k: parsed.append(str(src))
+                        or real(src, *a, **k))
+    monkeypatch.chdir(tmp_path)
+    s = get_solver(str(solver))
+    assert sorted(Path(p).name for p in parsed) == ["net.prototxt", "solver.prototxt"]
+    assert Path(s.net.source).name == Path(s.test_nets[0].source).name == "net.prototxt"
+
+
+def test_net_from_a_parsed_message_names_its_source():
+    from posenet_euler import Net
+    from posenet_euler.caffe.io import read_net_param
+    from posenet_euler.errors import NetError
+    msg = read_net_param('layer { name: "a" type: "Input" top: "x" input_param { shape { dim: 1 } } }'
+                         'layer { name: "a" type: "ReLU" bottom: "x" top: "y" }')
+    with pytest.raises(NetError, match=r"layer 'a' in nets/given\.prototxt: duplicate layer name"):
+        Net(msg, source="nets/given.prototxt")

@@ -31,11 +31,12 @@ import torch
 from google.protobuf import text_format
 
 from .. import log
+from ..caffe import caffe_pb2
 from ..errors import SolverError
 from ..fastpath import FastPath
 from . import nets as _nets
 from .ranks import RanksMixin
-from .state import SnapshotMixin
+from .snapshots import SnapshotMixin
 from .signals import SolverAction
 
 
@@ -46,7 +47,11 @@ class Solver(SnapshotMixin, RanksMixin):
     HISTORY_COPIES = 1   # AdaDelta and Adam keep a second history, after the first, as Caffe
 
     def __init__(self, solver, *, device=None, source=None, dist=None, fastpath=None):
-        param, source = _nets.read_param(solver, source)
+        if isinstance(solver, caffe_pb2.SolverParameter) and not solver.HasField("solver_type"):
+            # Already read (get_solver, training.train): used as given, not parsed or copied again.
+            param, source = solver, (str(source) if source else None)
+        else:
+            param, source = _nets.read_param(solver, source)
         self.param, self.source = param, source
         self.dist = dist
         self.rank, self.world_size = (dist.rank, dist.world_size) if dist else (0, 1)
@@ -78,7 +83,7 @@ class Solver(SnapshotMixin, RanksMixin):
         np.random.seed((seed + self.rank) % 2 ** 32)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         root = Path(source).resolve().parent if source else Path.cwd()
-        shard = {"rank": self.rank, "world_size": self.world_size}
+        shard = {"rank": self.rank, "world_size": self.world_size, "parsed": {}}
         self.net = _nets.train_net(param, source, seed, root, log.info, **shard).to(self.device)
         self.test_nets = [n.to(self.device) for n in _nets.test_nets(param, source, seed, root,
                                                                      log.info, **shard)]

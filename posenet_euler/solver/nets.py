@@ -18,7 +18,8 @@ from ..net import Net
 
 
 def read_param(solver, source=None):
-    """``(SolverParameter, source path or None)`` from a path, prototxt text or a message."""
+    """``(SolverParameter, source path or None)`` from a path, prototxt text or a message (a
+    message is copied). The one place a solver prototxt is parsed."""
     if isinstance(solver, caffe_pb2.SolverParameter):
         param = caffe_pb2.SolverParameter()
         param.CopyFrom(solver)
@@ -70,7 +71,21 @@ def _merge_state(phase, net_param, override) -> caffe_pb2.NetState:
     return state
 
 
-def train_net(param, source, seed, root, log, rank=0, world_size=1):
+def read_net_file(path: Path, parsed: dict | None = None):
+    """The NetParameter of a net file, parsed once per solver: the train net and the test nets
+    built from one ``net`` file get copies of one parse (``parsed`` maps path -> message)."""
+    key = str(Path(path).resolve())
+    if parsed is None or key not in parsed:
+        msg = read_net_param(str(path))
+        if parsed is None:
+            return msg
+        parsed[key] = msg
+    out = caffe_pb2.NetParameter()
+    out.CopyFrom(parsed[key])
+    return out
+
+
+def train_net(param, source, seed, root, log, rank=0, world_size=1, parsed=None):
     """Caffe's InitTrainNet: exactly one of net, net_param, train_net, train_net_param."""
     given = [f for f in ("net", "net_param", "train_net", "train_net_param") if param.HasField(f)]
     if len(given) != 1:
@@ -84,7 +99,7 @@ def train_net(param, source, seed, root, log, rank=0, world_size=1):
         log(f"Creating training net from {'train_net' if field == 'train_net' else 'net'} file: "
             f"{getattr(param, field)}")
         path = resolve(getattr(param, field), source, f"{field}")
-        net_param = read_net_param(str(path))
+        net_param = read_net_file(path, parsed)
     state = _merge_state(caffe_pb2.TRAIN, net_param,
                          param.train_state if param.HasField("train_state") else None)
     return _make(net_param, state, seed, path, root, rank, world_size)
@@ -93,17 +108,16 @@ def train_net(param, source, seed, root, log, rank=0, world_size=1):
 def _make(net_param, state, seed, path, root, rank=0, world_size=1):
     net_param.state.CopyFrom(state)
     phase = "TRAIN" if state.phase == caffe_pb2.TRAIN else "TEST"
-    # The resolved path (not the message) lets the net name its file in errors and resolve data
-    # sources next to it; the merged state is passed explicitly.
-    model = str(path) if path is not None else net_param
+    # The parsed message (its state merged) goes to the net with the file it came from, which the
+    # net names in errors; the file is not read again.
     # rank / world_size let the data layers read their share in TRAIN (Caffe's Skip); the seed is
     # the same on every rank, so fillers and shuffles agree and the ranks split one data stream.
-    net = Net(model, phase=phase, stages=list(state.stage), level=int(state.level), seed=seed,
-              root=root, rank=rank, world_size=world_size)
-    return net
+    return Net(net_param, phase=phase, stages=list(state.stage), level=int(state.level),
+               seed=seed, root=root, rank=rank, world_size=world_size,
+               source=str(path) if path is not None else None)
 
 
-def test_nets(param, source, seed, root, log, rank=0, world_size=1):
+def test_nets(param, source, seed, root, log, rank=0, world_size=1, parsed=None):
     """Caffe's InitTestNets: test_net_param, then test_net files, then copies of the generic net."""
     generic = int(param.HasField("net")) + int(param.HasField("net_param"))
     if generic > 1:
@@ -133,7 +147,7 @@ def test_nets(param, source, seed, root, log, rank=0, world_size=1):
             specs.append((f"net file: {param.net}", None, resolve(param.net, source, "net")))
     nets = []
     for i, (label, msg, path) in enumerate(specs):
-        net_param = read_net_param(msg if msg is not None else str(path))
+        net_param = read_net_param(msg) if msg is not None else read_net_file(path, parsed)
         state = _merge_state(caffe_pb2.TEST, net_param,
                              param.test_state[i] if len(param.test_state) else None)
         log(f"Creating test net (#{i}) specified by {label}")

@@ -1,7 +1,7 @@
 """The solver's snapshots: Caffe's model + solverstate files (binary or HDF5) and our resume file
 beside them (iteration, forwards per net, random generators), so a resumed run continues bit for
 bit.  Only :class:`~posenet_euler.solver.base.Solver` uses this mixin; see
-:mod:`posenet_euler.solver.snapshot` for the file helpers.
+:mod:`posenet_euler.solver.snapshot_files` for the file helpers.
 """
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from .. import log
 from ..caffe import caffe_pb2
 from ..caffe.io import read_solverstate, write_solverstate, array_to_blob, blob_to_array
 from ..errors import SolverError
-from . import snapshot as _snap
+from . import snapshot_files as _snap
 
 
 class SnapshotMixin:
