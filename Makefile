@@ -70,8 +70,7 @@ demo: $(STAMP) synth
 	$(CLI) demo --data $(DATA) --runs $(RUNS) --beta $(BETA_synthetic) $(GPUFLAG) $(ITERFLAG)
 
 lmdb: $(STAMP) $(if $(filter synthetic,$(SCENE)),synth)
-	$(CLI) lmdb $(SCENE) --data $(DATA) --out $(DATA)/lmdb/$(SCENE)
-	$(CLI) lmdb $(SCENE) --data $(DATA) --layout quaternion --out $(DATA)/lmdb/$(SCENE)_quaternion
+	$(CLI) lmdb $(SCENE) --data $(DATA) --layout euler,quaternion
 
 train: $(STAMP) $(if $(filter synthetic,$(SCENE)),synth)
 	$(CLI) run $(SCENE) --model $(MODEL) --data $(DATA) --runs $(RUNS) $(GPUFLAG) $(ITERFLAG) \

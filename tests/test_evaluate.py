@@ -8,7 +8,7 @@ import lmdb
 import numpy as np
 import pytest
 
-from posenet_euler.paper import evaluate
+from posenet_euler.paper import eval_batches, eval_net, eval_results, evaluate
 from posenet_euler.pose import geometry
 from posenet_euler.caffe import caffe_pb2
 from posenet_euler.caffe.io import read_net_param, write_binaryproto, write_caffemodel
@@ -101,7 +101,7 @@ def test_euler_eval_writes_results_and_uses_quaternion_angle(tmp_path):
     for name in EVAL_PLOTS:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not list(out.glob(".*tmp*"))
-    cols = evaluate.read_per_frame(out / "per_frame.csv")
+    cols = eval_results.read_per_frame(out / "per_frame.csv")
     assert list(cols["key"]) == [f"{i:010d}" for i in range(5)]
     assert cols["image"][3] == "seq-01/frame-000003.color.png"
     np.testing.assert_allclose(cols["orientation_error_deg"], [2.0, 0.0, 9.0, 6.0, 10.0], atol=1e-9)
@@ -190,16 +190,16 @@ def test_head_blob_detection_on_the_project_models():
         if not path.is_file():
             pytest.fail(f"{path} missing")
         net_param = read_net_param(path)
-        xyz, rot = evaluate.detect_head_blobs(net_param)
+        xyz, rot = eval_net.detect_head_blobs(net_param)
         assert xyz.startswith("cls3") and "xyz" in xyz
-        assert rot.startswith("cls3") and any(t in rot for t in evaluate.ROT_TOKENS)
-        assert evaluate.input_shape(net_param)[0] == 3
+        assert rot.startswith("cls3") and any(t in rot for t in eval_net.ROT_TOKENS)
+        assert eval_net.input_shape(net_param)[0] == 3
     net_param = read_net_param(deploy(3, xyz_top="pos", rot_top="ang"))
     with pytest.raises(NetError, match="--rot-blob"):
-        evaluate.detect_head_blobs(net_param)
+        eval_net.detect_head_blobs(net_param)
     # Without a cls3/loss3 top the last match is taken, here the only one.
-    assert evaluate.detect_head_blobs(net_param, rot_blob="ang") == ("cls1_fc_xyz", "ang")
-    assert evaluate.detect_head_blobs(net_param, "pos", "ang") == ("pos", "ang")
+    assert eval_net.detect_head_blobs(net_param, rot_blob="ang") == ("cls1_fc_xyz", "ang")
+    assert eval_net.detect_head_blobs(net_param, "pos", "ang") == ("pos", "ang")
 
 
 def test_eval_command(tmp_path, capsys):
@@ -232,7 +232,7 @@ def test_transform_matches_caffe_test_data_layer(golden_dir):
     from posenet_euler.caffe.io import read_binaryproto
     data = golden_dir / "data"
     mean_path = data / "posenet_style_mean.binaryproto"
-    batches = list(evaluate.iter_batches(data / "posenet_style_lmdb", 2, (3, 16, 16),
+    batches = list(eval_batches.iter_batches(data / "posenet_style_lmdb", 2, (3, 16, 16),
                                          read_binaryproto(mean_path), mean_path, "quaternion"))
     assert [len(k) for k, _, _ in batches] == [2, 2, 1]
     with h5py.File(data / "data_layer.h5", "r") as f:
@@ -291,7 +291,7 @@ def test_errors_do_not_depend_on_the_euler_convention(tmp_path, kind):
         errors[name] = res.orientation_errors
         # CSV angles are those of the convention, named by it.
         summary = evaluate.write_results(res, tmp_path / name / "eval", plots=False)
-        cols = evaluate.read_per_frame(tmp_path / name / "eval" / "per_frame.csv")
+        cols = eval_results.read_per_frame(tmp_path / name / "eval" / "per_frame.csv")
         names = conv.angle_names()
         true_ang = np.stack([cols[f"true_{n}"] for n in names], 1)
         pred_ang = np.stack([cols[f"pred_{n}"] for n in names], 1)
@@ -306,7 +306,7 @@ def test_errors_do_not_depend_on_the_euler_convention(tmp_path, kind):
 
 def test_euler_prediction_on_a_quaternion_lmdb_of_cambridge(tmp_path):
     """Cambridge quaternions are world-to-camera: an Euler prediction (any convention) is
-    compared with the file's quaternion as the same kind of rotation."""
+    compared with the file's quaternion as the same rotation, both stated camera-to-world."""
     from posenet_euler.pose.conventions import EulerConvention
     from posenet_euler.data.fixtures import make_cambridge
     src = make_cambridge(tmp_path / "src", train=((1, 2),), test=((2, 5),), size=(16, 12), seed=4)
@@ -319,10 +319,13 @@ def test_euler_prediction_on_a_quaternion_lmdb_of_cambridge(tmp_path):
     res = evaluate.evaluate(model, weights, lmdb_path)
     assert res.summary["label_layout"] == "quaternion" and res.summary["prediction"] == "euler"
     np.testing.assert_allclose(res.orientation_errors, want, atol=1e-4)
-    # The quaternion columns stay the file's (world-to-camera) quaternions, as PoseNet uses them.
+    # The quaternion columns are camera-to-world (as predict prints): the file's world-to-camera
+    # quaternions conjugated.
     rows = [l.split() for l in (src / "dataset_test.txt").read_text().splitlines()[3:] if l]
-    q_file = geometry.normalize_quat(np.array([[float(v) for v in r[4:]] for r in rows]))
-    np.testing.assert_allclose(res.true_quat, q_file, atol=1e-6)
+    q_file = np.array([[float(v) for v in r[4:]] for r in rows])
+    np.testing.assert_allclose(res.true_quat, geometry.normalize_quat(q_file * [1, -1, -1, -1]),
+                               atol=1e-6)
+    assert res.summary["quaternion_rotation"] == "camera-to-world"
 
 
 def test_convention_mismatch_is_an_error(tmp_path, capsys):

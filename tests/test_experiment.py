@@ -82,7 +82,8 @@ def test_mean_pose_baseline_matches_direct_computation(tiny):
     db = experiment.ensure_lmdb("synthetic", spec, data, workers=1)
     s = mean_pose_baseline(db, runs / "b")
     from posenet_euler.paper.baseline import poses_of, read_labels
-    manifest = json.loads((db / "manifest.json").read_text())
+    from posenet_euler.data.manifest import Manifest
+    manifest = Manifest.read(db)
     tp, tq = poses_of(read_labels(db / "train_lmdb"), "euler", manifest)
     sp, sq = poses_of(read_labels(db / "test_lmdb"), "euler", manifest)
     from posenet_euler.pose import geometry
@@ -150,3 +151,30 @@ def test_unknown_model_lists_the_known_ones(tiny):
     from posenet_euler.errors import ConfigError
     with pytest.raises(ConfigError, match="posenet_euler_small"):
         experiment.model_spec("no_such_model")
+
+
+@pytest.mark.parametrize("model", ["posenet_euler_small", "posenet_quaternion_small"])
+def test_predict_and_eval_state_the_same_camera_to_world_pose_on_cambridge(tmp_path, capsys,
+                                                                           model):
+    """Cambridge stores world-to-camera quaternions; predict and eval both print the
+    camera-to-world one, for an Euler and for a quaternion net alike."""
+    from posenet_euler.data.fixtures import make_cambridge
+    from posenet_euler.paper.eval_results import read_per_frame
+    data, runs = tmp_path / "data", tmp_path / "runs"
+    make_cambridge(data / "cambridge" / "shop", train=((1, 6),), test=((2, 3),), size=(96, 72))
+    assert main(["run", "shop", "--model", model, "--data", str(data), "--runs", str(runs),
+                 "--iterations", "2", "--workers", "1"]) == 0
+    folder = runs / "shop" / model
+    assert json.loads((folder / "summary.json").read_text())["quaternion_rotation"] == \
+        "camera-to-world"
+    cols = read_per_frame(folder / "per_frame.csv")
+    lmdb = json.loads((folder / "run.json").read_text())["lmdb"]
+    capsys.readouterr()
+    images = [str(data / "cambridge" / "shop" / name) for name in cols["image"]]
+    assert main(["predict", *images, "--model", str(folder / "deploy.prototxt"), "--weights",
+                 str(folder / "snapshots" / f"{model}_iter_2.caffemodel"), "--lmdb", lmdb]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 3 and all("quaternion wxyz (camera-to-world)" in l for l in lines)
+    printed = np.array([[float(v) for v in l.split(")")[-1].split()] for l in lines])
+    want = np.stack([cols[f"pred_q{c}"] for c in "wxyz"], 1)
+    np.testing.assert_allclose(printed, want, atol=2e-5)

@@ -4,7 +4,6 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
-from pathlib import Path
 
 from ..pose.conventions import ROTATIONS, SEQUENCES
 from ..data import lmdb_writer, scenes
@@ -17,7 +16,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="a scene name (looked up in <data>/7scenes/ and <data>/cambridge/) or a folder")
     p.add_argument("--data", default=None,
                    help="data folder (default: $POSENET_EULER_DATA or ./data)")
-    p.add_argument("--out", default=None, help="output folder (default: <data>/lmdb/<scene>)")
+    p.add_argument("--out", default=None,
+                   help="output folder of a single layout (default: <data>/lmdb/<scene> for the "
+                        "paper's 455x256 Euler labels, with a suffix for anything else: "
+                        "<scene>_quaternion, <scene>_85x64, <scene>_YXZ)")
     p.add_argument("--resize", default="455x256",
                    help="WIDTHxHEIGHT (PoseNet: 455x256), the shorter side (256), or none")
     p.add_argument("--encoded", choices=("png", "jpg"), default=None,
@@ -25,9 +27,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=None,
                    help="decode/resize processes (default: all cores; 1: no pool)")
     p.add_argument("--seed", type=int, default=0, help="seed of the training-order shuffle")
-    p.add_argument("--layout", default="euler", choices=("euler", "quaternion", "posenet7"),
-                   help="label layout in float_data: euler = x y z yaw pitch roll (degrees), "
-                        "quaternion/posenet7 = x y z w p q r (PoseNet's)")
+    p.add_argument("--layout", default="euler", type=_layouts, metavar="LAYOUT[,LAYOUT]",
+                   help="label layout(s) in float_data: euler = x y z yaw pitch roll (degrees), "
+                        "quaternion/posenet7 = x y z w p q r (PoseNet's); 'euler,quaternion' "
+                        "builds both from one decode of each image (make lmdb)")
+    p.add_argument("--missing", action="store_true",
+                   help="keep each existing build whose manifest matches (an existing one that "
+                        "does not is an error); build only the missing layouts")
     p.add_argument("--euler-seq", default="ZYX", choices=SEQUENCES, metavar="SEQ",
                    help="Euler axis sequence of the labels, uppercase intrinsic / lowercase "
                         "extrinsic (scipy's naming, e.g. ZYX, YXZ, zxz); default ZYX = Z-Y'-X'' "
@@ -39,6 +45,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress line")
 
 
+def _layouts(text: str) -> list[str]:
+    from ..data.labels import canonical_layout
+    try:
+        return [canonical_layout(t) for t in text.split(",") if t.strip()]
+    except Exception as exc:   # argparse turns this into a usage error
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def register(sub) -> None:
     p = sub.add_parser("lmdb", help=HELP, description=HELP)
     add_arguments(p)
@@ -46,21 +60,25 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from ..data.builds import ensure_builds
     scene = scenes.load_scene(args.scene, args.data)
-    out = Path(args.out) if args.out else scenes.data_root(args.data) / "lmdb" / scene.name
-    opts = lmdb_writer.BuildOptions(layout=args.layout, resize=args.resize, encoded=args.encoded,
+    opts = lmdb_writer.BuildOptions(resize=args.resize, encoded=args.encoded,
                                     workers=args.workers, seed=args.seed,
                                     progress=not args.quiet, euler_seq=args.euler_seq,
                                     rotation=args.rotation)
     command = getattr(args, "_command", None) or "posenet-euler lmdb " + " ".join(
         shlex.quote(a) for a in sys.argv[1:] if a != "lmdb")
-    m = lmdb_writer.build_scene(scene, out, opts, command=command)
-    counts = ", ".join(f"{k} {v['count']}" for k, v in m["splits"].items())
-    labels = m["label_layout"]
-    if labels == "euler":
-        labels += f" {' '.join(m['label_fields'][3:])} ({m['euler_convention']['euler_seq']} of "
-        labels += f"the {m['euler_convention']['rotation']} rotation)"
-    print(f"wrote {out} ({counts} frames, {m['resize']}, labels {labels})")
+    for b in ensure_builds(scene, scenes.data_root(args.data), args.layout, opts, out=args.out,
+                           rebuild=not args.missing, command=command):
+        m = b.manifest
+        counts = ", ".join(f"{k} {v['count']}" for k, v in m["splits"].items())
+        labels = m["label_layout"]
+        if labels == "euler":
+            conv = m["euler_convention"]
+            labels += f" {' '.join(m['label_fields'][3:])} ({conv['euler_seq']} of the " \
+                      f"{conv['rotation']} rotation)"
+        print(f"{'wrote' if b.built else 'kept'} {b.folder} ({counts} frames, {m['resize']}, "
+              f"labels {labels})")
     return 0
 
 

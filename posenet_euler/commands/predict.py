@@ -1,12 +1,10 @@
 """``posenet-euler predict``: the pose of each image, from a deploy net and its weights."""
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import numpy as np
 
 from ..errors import ConfigError, DataError
+from ..pose.conventions import for_dataset
 
 
 def register(sub):
@@ -39,32 +37,29 @@ def run(args) -> int:
     import cv2
     import torch
 
-    from ..pose import geometry
     from ..caffe.io import read_binaryproto
-    from ..pose.conventions import DEFAULT, from_manifest
-    from ..data.lmdb_writer import parse_resize, resize_image
+    from ..data.labels import POSE_FRAME, quat_of_rotation
+    from ..data.lmdb_writer import resize_image
+    from ..data.manifest import Manifest, parse_resize
     from ..devices import select_device
-    from ..paper.evaluate import detect_head_blobs, input_shape, prepare_net_param
-    from ..net import Net
+    from ..paper.eval_net import detect_head_blobs, input_shape, load_net, prepare_net_param
+    from ..pose import geometry
 
-    manifest, conv = {}, DEFAULT
+    manifest = None
     if args.lmdb:
-        mpath = Path(args.lmdb) / "manifest.json"
-        if not mpath.is_file():
+        manifest = Manifest.find(args.lmdb)
+        if manifest is None:
             raise ConfigError(f"--lmdb {args.lmdb}: no manifest.json there")
-        manifest = json.loads(mpath.read_text())
-        conv = from_manifest(manifest, str(mpath)) or DEFAULT
-    resize = parse_resize(args.resize or manifest.get("resize") or "455x256")
-    mean_path = args.mean or (str(Path(args.lmdb) / manifest.get("mean_file", "mean.binaryproto"))
-                              if args.lmdb else None)
+    dataset = manifest.dataset if manifest else "7scenes"
+    conv = manifest.euler_convention() if manifest else for_dataset(dataset)
+    resize = parse_resize(args.resize or (manifest and manifest.resize) or "455x256")
+    mean_path = args.mean or (manifest.mean_path() if manifest else None)
     net_param, _ = prepare_net_param(args.model)
     c, h, w = input_shape(net_param)
     xyz_blob, rot_blob = detect_head_blobs(net_param)
     mean = _mean_crop(read_binaryproto(mean_path), c, h, w, mean_path) if mean_path else 0.0
-    net = Net(net_param, phase="TEST").to(select_device(args.gpu, quiet=True))
-    rep = net.copy_from(args.weights)
-    if rep["missing"]:
-        raise ConfigError(f"{args.weights}: no weights for layer(s) {', '.join(rep['missing'])}")
+    net = load_net(net_param, args.weights, select_device(args.gpu, quiet=True),
+                   (xyz_blob, rot_blob))
     for path in args.images:
         img = cv2.imread(path, cv2.IMREAD_COLOR)
         if img is None:
@@ -79,14 +74,11 @@ def run(args) -> int:
             net.forward(data=torch.from_numpy(np.ascontiguousarray(x_in)))
         pos = net.blobs[xyz_blob][0].cpu().numpy().astype(np.float64)
         rot = net.blobs[rot_blob][0].cpu().numpy().astype(np.float64)
-        if rot.shape[-1] == 3:
-            q = conv.quat_from_label(rot)
-            ang = geometry.wrap_degrees(rot)
-        else:
-            q = geometry.normalize_quat(rot)
-            ang = geometry.quat_to_euler(q)
-        names = conv.angle_names() if rot.shape[-1] == 3 else ("yaw", "pitch", "roll")
+        q = quat_of_rotation(rot, conv, dataset, f"blob '{rot_blob}'")
+        # Angles of the LMDB's convention, as eval's per_frame.csv gives them.
+        ang = (geometry.wrap_degrees(rot) if rot.shape[-1] == 3
+               else conv.label_from_matrix(geometry.quat_to_matrix(q), tol=None))
         print(f"{path}: position {pos[0]:.4f} {pos[1]:.4f} {pos[2]:.4f} m; "
-              + " ".join(f"{n} {a:.2f}" for n, a in zip(names, ang))
-              + f" deg; quaternion wxyz {q[0]:.5f} {q[1]:.5f} {q[2]:.5f} {q[3]:.5f}")
+              + " ".join(f"{n} {a:.2f}" for n, a in zip(conv.angle_names(), ang))
+              + f" deg; quaternion wxyz ({POSE_FRAME}) {q[0]:.5f} {q[1]:.5f} {q[2]:.5f} {q[3]:.5f}")
     return 0

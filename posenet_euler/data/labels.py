@@ -7,13 +7,20 @@
 ``quaternion`` x y z w p q r         (PoseNet's own 7-float layout, what its prototxts slice 3 + 4)
 
 ``posenet7`` is accepted as another name for ``quaternion``.
+
+:func:`label_pose` / :func:`quat_of_rotation` are the one place a label (or a net's orientation
+output) becomes a quaternion: always of the camera-to-world rotation (:data:`POSE_FRAME`, the
+camera's orientation in the world, the frame its position is given in), whatever the dataset
+stores. 7-Scenes pose files are camera-to-world already; a Cambridge quaternion (world-to-camera,
+as PoseNet stores it) is conjugated.
 """
 from __future__ import annotations
 
 import numpy as np
 
+from ..pose import geometry
 from ..pose.conventions import EulerConvention, for_dataset
-from ..errors import ConfigError
+from ..errors import ConfigError, DataError
 from .scenes import rotation_world_cam
 
 LAYOUTS: dict[str, tuple[str, ...]] = {
@@ -23,6 +30,7 @@ LAYOUTS: dict[str, tuple[str, ...]] = {
 ALIASES = {"posenet7": "quaternion", "quat": "quaternion"}
 
 QUATERNION_CONVENTION = "w x y z (scalar first)"
+POSE_FRAME = "camera-to-world"     # the rotation every quaternion this package outputs is of
 
 
 def canonical_layout(name: str) -> str:
@@ -69,3 +77,32 @@ def split_label(vec, layout: str) -> tuple[np.ndarray, np.ndarray]:
     if v.shape[-1] != n:
         raise ConfigError(f"label layout '{layout}' has {n} values, got {v.shape[-1]}")
     return v[..., :3], v[..., 3:]
+
+
+def quat_of_rotation(rot, convention: EulerConvention | None = None, dataset: str = "7scenes",
+                     where: str = "labels") -> np.ndarray:
+    """(..., 3) Euler angles under ``convention`` (default: :func:`conventions.for_dataset`) or
+    (..., 4) quaternions as the quaternion layout stores them (the dataset's own: Cambridge
+    world-to-camera) -> (..., 4) unit quaternions (w, x, y, z), w >= 0, of the camera-to-world
+    rotation. DataError naming ``where`` for any other width or a zero quaternion."""
+    r = np.asarray(rot, dtype=np.float64)
+    try:
+        if r.shape[-1] == 3:
+            return (convention or for_dataset(dataset)).quat_from_label(r)
+        if r.shape[-1] == 4:
+            q = geometry.normalize_quat(r)
+            if dataset == "cambridge":
+                q = geometry.normalize_quat(q * np.array([1.0, -1.0, -1.0, -1.0]))
+            return q
+    except ValueError as exc:
+        raise DataError(f"{where}: {exc}") from None
+    raise DataError(f"{where}: {r.shape[-1]} orientation values; expected 3 (Euler angles) or 4 "
+                    f"(a quaternion)")
+
+
+def label_pose(vec, layout: str, convention: EulerConvention | None = None,
+               dataset: str = "7scenes", where: str = "labels") -> tuple[np.ndarray, np.ndarray]:
+    """(positions (..., 3) metres, camera-to-world unit quaternions (..., 4)) of labels in
+    ``layout``."""
+    pos, rot = split_label(vec, layout)
+    return pos, quat_of_rotation(rot, convention, dataset, where)

@@ -7,15 +7,19 @@ grow with the scene); the main process writes the LMDB and keeps a float64 runni
 Everything is built in ``<target>.tmp-<pid>`` and renamed onto the target only when complete.
 
 Euler labels follow an :class:`~posenet_euler.pose.conventions.EulerConvention` (default: the paper's,
-Z-Y'-X'' of the dataset's own rotation in degrees), recorded in the manifest with a pose report
-per split (angle ranges, wrap jumps, gimbal lock; also logged) and ``pose_angles.png``.
+Z-Y'-X'' of the dataset's own rotation in degrees), recorded in the manifest
+(:class:`~posenet_euler.data.manifest.Manifest`) with a pose report per split (angle ranges, wrap
+jumps, gimbal lock; also logged) and ``pose_angles.png``.
+
+:func:`build_layouts` writes several label layouts of one scene from one decode of each image (the
+Datum's pixels are shared, only ``float_data`` differs): ``make lmdb`` builds the Euler and the
+quaternion LMDBs that way.
 """
 from __future__ import annotations
 
 import collections
 import ctypes
 import datetime as _dt
-import json
 import multiprocessing as mp
 import os
 import shutil
@@ -36,49 +40,20 @@ from ..errors import ConfigError, DataError
 from ..pose.report import format_report, plot_histograms, pose_report
 from . import labels as _labels
 from ..files import atomic_write, clean_stale_folders, replace_folder, temp_folder
+from .manifest import DEFAULT_RESIZE, Manifest, parse_resize, read_frames_txt, resize_text
 from .progress import Progress
 from .scenes import Frame, Scene, scene_rotations
 
-__all__ = ["BuildOptions", "Progress", "build_scene", "write_split", "write_mean", "mean_blob",
-           "parse_resize", "resize_image", "read_frames_txt", "DEFAULT_RESIZE"]
+__all__ = ["BuildOptions", "Progress", "build_scene", "build_layouts", "write_split", "write_mean",
+           "mean_blob", "parse_resize", "resize_text", "resize_image", "read_frames_txt",
+           "DEFAULT_RESIZE"]
 
-DEFAULT_RESIZE = (455, 256)        # (width, height), PoseNet's cv2.resize(X, (455, 256))
 KEY_FORMAT = "%010d"
 POSE_PLOT = "pose_angles.png"
 _INITIAL_MAP_SIZE = 64 << 20
 
 
 # -- options ------------------------------------------------------------------------------------
-
-def parse_resize(text) -> tuple | int | None:
-    """'455x256' → (455, 256) (width, height); '256' → 256 (shorter side); 'none' or '0' → None."""
-    if text is None or isinstance(text, (tuple, int)):
-        return None if text == 0 else text
-    s = str(text).strip().lower()
-    if s in ("", "none", "0", "no", "off"):
-        return None
-    try:
-        if "x" in s:
-            w, h = (int(v) for v in s.split("x", 1))
-            if w > 0 and h > 0:
-                return (w, h)
-        else:
-            v = int(s)
-            if v > 0:
-                return v
-    except ValueError:
-        pass
-    raise ConfigError(f"--resize '{text}': use WIDTHxHEIGHT (e.g. 455x256), the shorter side "
-                      f"(e.g. 256) or 'none'")
-
-
-def resize_text(spec) -> str:
-    if spec is None:
-        return "none"
-    if isinstance(spec, tuple):
-        return f"{spec[0]}x{spec[1]}"
-    return f"shorter side {spec}"
-
 
 def resize_image(img: np.ndarray, spec) -> np.ndarray:
     if spec is None:
@@ -154,12 +129,12 @@ def _worker_init() -> None:
 
 
 def _process_chunk(task):
-    """Decode, resize, serialize. Returns (Datum bytes list, uint32 pixel sum or None, shapes,
-    CPU seconds spent)."""
+    """Decode, resize, serialize. Returns (per label layout a Datum bytes list, uint32 pixel sum or
+    None, shapes, CPU seconds spent)."""
     t0 = time.process_time()
     items, resize, encoded, want_sum = task
-    out, shapes, total = [], [], None
-    for path, label in items:
+    out, shapes, total = [[] for _ in (items[0][1] if items else ())], [], None
+    for path, labels in items:
         img = cv2.imread(path, cv2.IMREAD_COLOR)
         if img is None:
             raise DataError(f"{path}: cannot read image (missing, truncated or not an image)")
@@ -177,8 +152,10 @@ def _process_chunk(task):
         else:
             d.channels, d.height, d.width = chw.shape
             d.data = chw.tobytes()
-        d.float_data.extend(label)
-        out.append(d.SerializeToString())
+        for k, label in enumerate(labels):     # one decode, one Datum per label layout
+            d.ClearField("float_data")
+            d.float_data.extend(label)
+            out[k].append(d.SerializeToString())
         shapes.append(chw.shape)
         if want_sum:
             if total is None:
@@ -251,27 +228,37 @@ def _put_chunk(env, start: int, values: list[bytes]) -> None:
             raise
 
 
-def write_split(path: Path, frames: list[Frame], opts: BuildOptions, *, shuffle: bool,
-                want_mean: bool, frames_txt: Path | None = None, label: str = "",
-                pool=None, kind: str = "7scenes") -> dict:
-    """Write one LMDB (decoding in ``pool`` when given) of frames of a dataset ``kind``. Returns
-    {'count', 'shape', 'mean' (or None), 'order', 'seconds', 'decode_cpu_s'}."""
+def write_split(path, frames: list[Frame], opts: BuildOptions, *, shuffle: bool,
+                want_mean: bool, frames_txt=None, label: str = "", pool=None,
+                kind: str = "7scenes", layouts=None) -> dict:
+    """Write one LMDB per label layout (``path`` one folder, or a list of folders, one per entry
+    of ``layouts``; default ``opts.layout``) of frames of a dataset ``kind``, decoding each image
+    once (in ``pool`` when given). Returns {'count', 'shape', 'mean' (or None), 'order',
+    'seconds', 'decode_cpu_s'}."""
     t_start = time.perf_counter()
+    layouts = list(layouts or [opts.layout])
+    paths = [Path(p) for p in (path if isinstance(path, (list, tuple)) else [path])]
+    texts = [Path(p) for p in (frames_txt if isinstance(frames_txt, (list, tuple))
+                               else ([frames_txt] if frames_txt else []))]
+    if len(paths) != len(layouts):
+        raise ConfigError(f"{len(paths)} LMDB folders for {len(layouts)} label layouts")
     order = (np.random.default_rng(opts.seed).permutation(len(frames)) if shuffle
              else np.arange(len(frames)))
     conv = opts.convention(kind)
-    vecs = [_labels.label_vector(f.position, f.quat, opts.layout, conv, kind).tolist()
+    vecs = [[_labels.label_vector(f.position, f.quat, lay, conv, kind).tolist() for lay in layouts]
             for f in frames]
     tasks = (([(str(frames[i].image), vecs[i]) for i in order[s:s + opts.chunk]],
               opts.resize, opts.encoded, want_mean) for s in range(0, len(order), opts.chunk))
-    path.mkdir(parents=True, exist_ok=True)
-    env = lmdb.open(str(path), map_size=int(opts.map_size), subdir=True, meminit=False,
-                    sync=False, map_async=True)
-    prog = Progress(len(frames), label or path.name, enabled=opts.progress)
+    envs = []
+    for p in paths:
+        p.mkdir(parents=True, exist_ok=True)
+        envs.append(lmdb.open(str(p), map_size=int(opts.map_size), subdir=True, meminit=False,
+                              sync=False, map_async=True))
+    prog = Progress(len(frames), label or paths[0].name, enabled=opts.progress)
     total, shape, written, cpu = None, None, 0, 0.0
-    ftxt = open(frames_txt, "w") if frames_txt else None
+    ftxts = [open(t, "w") for t in texts]
     try:
-        for values, part, shapes, chunk_cpu in _results(tasks, pool, int(opts.workers)):
+        for per_layout, part, shapes, chunk_cpu in _results(tasks, pool, int(opts.workers)):
             cpu += chunk_cpu
             for j, s in enumerate(shapes):
                 if shape is None:
@@ -281,25 +268,28 @@ def write_split(path: Path, frames: list[Frame], opts: BuildOptions, *, shuffle:
                     raise DataError(f"{f.image}: image is {'x'.join(map(str, s))} (CxHxW) after "
                                     f"resizing but earlier frames are {'x'.join(map(str, shape))}; "
                                     f"the mean image needs one size (use --resize WxH)")
-            if written == 0 and values:
-                # Size the map from the first chunk; doubling on MapFullError covers the rest.
-                est = int(sum(map(len, values)) / len(values) * len(frames) * 1.25) + (16 << 20)
-                if est > env.info()["map_size"]:
-                    env.set_mapsize(est)
-            _put_chunk(env, written, values)
+            for env, values in zip(envs, per_layout):
+                if written == 0 and values:
+                    # Size the map from the first chunk; doubling on MapFullError covers the rest.
+                    est = int(sum(map(len, values)) / len(values) * len(frames) * 1.25) + (16 << 20)
+                    if est > env.info()["map_size"]:
+                        env.set_mapsize(est)
+                _put_chunk(env, written, values)
             if part is not None:
                 if total is None:
                     total = np.zeros(part.shape, np.float64)
                 total += part
-            if ftxt:
-                for j in range(len(values)):
+            for ftxt in ftxts:
+                for j in range(len(shapes)):
                     ftxt.write(f"{KEY_FORMAT % (written + j)} {frames[order[written + j]].name}\n")
-            written += len(values)
-            prog.update(len(values))
-        env.sync(True)
+            written += len(shapes)
+            prog.update(len(shapes))
+        for env in envs:
+            env.sync(True)
     finally:
-        env.close()
-        if ftxt:
+        for env in envs:
+            env.close()
+        for ftxt in ftxts:
             ftxt.close()
     prog.close()
     mean = (total / written).astype(np.float32)[None] if (want_mean and written) else None
@@ -351,99 +341,108 @@ def pose_reports(scene: Scene, conv: EulerConvention) -> tuple[dict, dict]:
 def build_scene(scene: Scene, out, opts: BuildOptions | None = None, command: str | None = None
                 ) -> dict:
     """Write ``out/{train,test}_lmdb``, ``{train,test}_frames.txt``, ``mean.binaryproto``,
-    ``pose_angles.png`` and ``manifest.json``. Returns the manifest.
+    ``pose_angles.png`` and ``manifest.json`` of ``opts.layout``. Returns the manifest (a dict).
 
     With ``workers > 1`` the decoding runs in a multiprocessing (forkserver) pool, so a script
     calling this must do so under ``if __name__ == "__main__":`` (or pass ``workers=1``).
     """
     opts = (opts or BuildOptions()).check()
-    target = Path(out)
-    if not looks_like_output(target):
-        raise DataError(f"{target}: exists and is not an LMDB output folder (no manifest.json, "
-                        f"train_lmdb or test_lmdb); refusing to replace it")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    clean_stale_folders(target)
-    tmp = temp_folder(target)
-    tmp.mkdir()
+    return build_layouts(scene, {opts.layout: out}, opts, command)[opts.layout]
+
+
+def build_layouts(scene: Scene, outs: dict, opts: BuildOptions | None = None,
+                  command: str | None = None) -> dict:
+    """:func:`build_scene` for several label layouts at once, ``outs`` = {layout: folder}: each
+    image is decoded and resized once, the pixels go into every layout's LMDBs, the mean is
+    computed once. Each folder is built in its own temporary folder and replaces its target only
+    when every one is complete. Returns {layout: manifest dict}."""
+    opts = (opts or BuildOptions()).check()
+    layouts = [_labels.canonical_layout(k) for k in outs]
+    targets = [Path(outs[k]) for k in outs]
+    if len(set(layouts)) != len(layouts) or len({t.resolve() for t in targets}) != len(targets):
+        raise ConfigError(f"one folder per label layout, each layout once: {dict(outs)}")
+    for target in targets:
+        if not looks_like_output(target):
+            raise DataError(f"{target}: exists and is not an LMDB output folder (no manifest.json, "
+                            f"train_lmdb or test_lmdb); refusing to replace it")
+    tmps = []
     pool = None
     conv = opts.convention(scene.kind)
     try:
+        for target in targets:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            clean_stale_folders(target)
+            tmps.append(temp_folder(target))
+            tmps[-1].mkdir()
         reports, angles = pose_reports(scene, conv)
         n_chunks = sum(-(-len(f) // opts.chunk) for f in scene.frames.values())
         if n_chunks > 2:          # a pool costs ~0.5 s to start; tiny scenes are done sooner
             pool = make_pool(int(opts.workers))
-        splits = {}
-        shape = None
+        splits, shape, decode_cpu = {}, None, 0.0
         t_start = time.perf_counter()
-        decode_cpu = 0.0
         for split in ("train", "test"):
             if split not in scene.frames:
                 continue
-            res = write_split(tmp / f"{split}_lmdb", scene.frames[split], opts,
+            res = write_split([t / f"{split}_lmdb" for t in tmps], scene.frames[split], opts,
                               shuffle=(split == "train"), want_mean=(split == "train"),
-                              frames_txt=tmp / f"{split}_frames.txt",
-                              label=f"{scene.name} {split}", pool=pool, kind=scene.kind)
+                              frames_txt=[t / f"{split}_frames.txt" for t in tmps],
+                              label=f"{scene.name} {split}", pool=pool, kind=scene.kind,
+                              layouts=layouts)
             decode_cpu += res["decode_cpu_s"]
             if split == "train" and res["mean"] is not None:
-                write_mean(tmp / "mean.binaryproto", res["mean"])
+                for t in tmps:
+                    write_mean(t / "mean.binaryproto", res["mean"])
                 shape = res["shape"]
             splits[split] = {"lmdb": f"{split}_lmdb", "frames": f"{split}_frames.txt",
                              "count": res["count"], "image_shape_chw": res["shape"],
                              "order": "shuffled (seed %d)" % opts.seed if split == "train"
                              else "sequence order",
                              "split_file": str(scene.split_files.get(split, ""))}
-        layout = opts.layout
-        manifest = {
-            "scene": scene.name,
-            "dataset": scene.kind,
-            "source": str(Path(scene.root).resolve()),
-            "created": _dt.datetime.now().isoformat(timespec="seconds"),
-            "command": command or f"build_scene({scene.name!r})",
-            "label_layout": layout,
-            "label_fields": _labels.label_fields(layout, conv),
-            # The convention of the Euler labels (and of the pose report, whatever the layout).
-            "euler_convention": conv.to_dict(),
-            "quaternion_convention": _labels.QUATERNION_CONVENTION,
-            "rotation_source": ("pose.txt 3x3 block (camera-to-world)" if scene.kind == "7scenes"
-                                else "dataset_*.txt W P Q R as given"),
-            "resize": resize_text(opts.resize),
-            "image_shape_chw": shape,
-            "encoded": opts.encoded or "raw",
-            "key_format": KEY_FORMAT,
-            "mean_file": "mean.binaryproto" if shape is not None else None,
-            "seed": opts.seed,
-            "splits": splits,
-            "pose_report": reports,
-            "pose_plot": None,
-        }
         n_all = sum(v["count"] for v in splits.values())
         secs = time.perf_counter() - t_start
-        manifest["build"] = {
+        build = {
             "workers": int(opts.workers), "seconds": round(secs, 3),
             "frames_per_s": round(n_all / secs, 1) if secs > 0 else None,
             # CPU time of decode + resize + serialize, per frame: what one free core would need.
             "decode_cpu_ms_per_frame": round(1e3 * decode_cpu / n_all, 3) if n_all else None,
+            "label_layouts_from_one_decode": layouts,
         }
-        if opts.pose_plot and angles:
-            plot_histograms(angles, tmp / POSE_PLOT, conv,
-                            title=f"{scene.name}: {conv.describe()}")
-            manifest["pose_plot"] = POSE_PLOT
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+        manifests = {}
+        for layout, target, tmp in zip(layouts, targets, tmps):
+            m = _manifest(scene, target, layout, conv, opts, splits, shape, reports, build,
+                          command)
+            if opts.pose_plot and angles:
+                plot_histograms(angles, tmp / POSE_PLOT, conv,
+                                title=f"{scene.name}: {conv.describe()}")
+                m.extra["pose_plot"] = POSE_PLOT
+            m.write(tmp)
+            manifests[layout] = m.to_dict()
         close_pool(pool)
         pool = None
-        replace_folder(tmp, target)
+        for tmp, target in zip(tmps, targets):
+            replace_folder(tmp, target)
     except BaseException:
         close_pool(pool)
-        shutil.rmtree(tmp, ignore_errors=True)
+        for tmp in tmps:
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return manifest
+    return manifests
 
 
-def read_frames_txt(path) -> list[tuple[str, str]]:
-    """(key, image path relative to the scene) pairs of a ``*_frames.txt``."""
-    out = []
-    for line in Path(path).read_text().splitlines():
-        if line.strip():
-            k, name = line.split(" ", 1)
-            out.append((k, name))
-    return out
+def _manifest(scene, target, layout, conv, opts, splits, shape, reports, build, command
+              ) -> Manifest:
+    return Manifest(
+        lmdb_dir=Path(target), scene=scene.name, dataset=scene.kind, label_layout=layout,
+        # The convention of the Euler labels (and of the pose report, whatever the layout).
+        convention=conv, resize=resize_text(opts.resize),
+        mean_file="mean.binaryproto" if shape is not None else None, splits=splits,
+        extra={"source": str(Path(scene.root).resolve()),
+               "created": _dt.datetime.now().isoformat(timespec="seconds"),
+               "command": command or f"build_scene({scene.name!r})",
+               "label_fields": _labels.label_fields(layout, conv),
+               "quaternion_convention": _labels.QUATERNION_CONVENTION,
+               "rotation_source": ("pose.txt 3x3 block (camera-to-world)"
+                                   if scene.kind == "7scenes" else "dataset_*.txt W P Q R as given"),
+               "image_shape_chw": shape, "encoded": opts.encoded or "raw",
+               "key_format": KEY_FORMAT, "seed": opts.seed, "pose_report": reports,
+               "pose_plot": None, "build": build})

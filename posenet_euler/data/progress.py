@@ -17,7 +17,12 @@ class Progress:
 
     def _line(self) -> str:
         dt = max(time.perf_counter() - self.t0, 1e-9)
-        return f"{self.label}: {self.done}/{self.total} frames ({self.done / dt:.0f}/s)"
+        rate = self.done / dt
+        left = ""
+        if 0 < self.done < self.total:
+            left = ", about " + time.strftime("%H:%M:%S", time.gmtime((self.total - self.done)
+                                                                      / rate)) + " left"
+        return f"{self.label}: {self.done}/{self.total} frames ({rate:.0f} frames/s{left})"
 
     def update(self, n: int = 1) -> None:
         self.done += n

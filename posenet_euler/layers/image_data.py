@@ -1,10 +1,11 @@
 """ImageData: batches of images named in a "path label" list, read with OpenCV as Caffe does.
 
 Images are read BGR (or grayscale when ``is_color: false``), resized with cv2.resize's default
-bilinear filter when new_height/new_width are set, and transformed like Caffe's DataTransformer:
-crop (random in TRAIN, centred in TEST), mirror (random when enabled, in either phase), then
-``(pixel - mean) * scale``.  The random draws come from a generator seeded by the net's, so a seed
-reproduces a run, though not Caffe's own random stream.
+bilinear filter when new_height/new_width are set, and transformed by the Data layer's
+:class:`~posenet_euler.data.transform.DataTransformer` (Caffe's: crop random in TRAIN, centred in
+TEST; mirror random when enabled, in either phase; then ``(pixel - mean) * scale``).  The random
+draws come from generators seeded by the net's, so a seed reproduces a run, though not Caffe's own
+random stream.
 """
 from __future__ import annotations
 
@@ -13,87 +14,28 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import DataError
+from ..data.transform import DataTransformer
+from ..errors import DataError, PosenetEulerError
 from .base import Layer, register
 
 
-def _read_mean_file(layer: Layer, path: Path) -> np.ndarray:
-    from ..caffe import caffe_pb2
-    blob = caffe_pb2.BlobProto()
+def _transformer(layer: Layer, tp) -> DataTransformer:
+    """Caffe's DataTransformer (:mod:`posenet_euler.data.transform`), the mean file read with
+    :func:`posenet_euler.caffe.io.read_binaryproto`; errors name the layer."""
+    from ..caffe.io import read_binaryproto
+    mean = src = None
+    if tp.mean_file:
+        path = layer.ctx.resolve(tp.mean_file)
+        try:
+            mean = read_binaryproto(path)
+        except PosenetEulerError as exc:
+            raise DataError(f"layer '{layer.name}' (type {layer.TYPE}): cannot read mean file "
+                            f"{path}: {exc}") from None
+        src = str(path)
     try:
-        blob.ParseFromString(path.read_bytes())
-    except Exception as exc:  # noqa: BLE001 - any parse failure is a bad file
-        raise DataError(f"layer '{layer.name}' (type {layer.TYPE}): cannot read mean file {path}: "
-                        f"{exc}") from None
-    if blob.HasField("shape"):
-        shape = tuple(int(d) for d in blob.shape.dim)
-    else:
-        shape = (blob.num, blob.channels, blob.height, blob.width)
-    arr = np.asarray(blob.data, dtype=np.float32)
-    if arr.size != int(np.prod(shape)):
-        raise DataError(f"layer '{layer.name}': mean file {path} holds {arr.size} values for shape "
-                        f"{shape}")
-    arr = arr.reshape(shape)
-    return arr.reshape(arr.shape[-3:]) if arr.ndim >= 3 else arr
-
-
-class ImageTransform:
-    """Caffe's DataTransformer::Transform for an HxWxC uint8 image (cv::Mat)."""
-
-    def __init__(self, layer: Layer, tp, gen: torch.Generator):
-        self.layer = layer
-        self.scale = float(tp.scale)
-        self.mirror = bool(tp.mirror)
-        self.crop = int(tp.crop_size)
-        self.phase = layer.phase
-        self.gen = gen
-        self.mean_values = [float(v) for v in tp.mean_value]
-        self.mean = None
-        if tp.mean_file:
-            if self.mean_values:
-                raise layer.error("cannot specify mean_file and mean_value at the same time")
-            self.mean = _read_mean_file(layer, layer.ctx.resolve(tp.mean_file))
-
-    def _rand(self, n: int) -> int:
-        return int(torch.randint(0, n, (1,), generator=self.gen).item())
-
-    def out_shape(self, img: np.ndarray) -> tuple[int, int, int]:
-        h, w, c = img.shape
-        return (c, self.crop, self.crop) if self.crop else (c, h, w)
-
-    def __call__(self, img: np.ndarray, out: np.ndarray) -> None:
-        h, w, c = img.shape
-        err = self.layer.error
-        if self.mean is not None and self.mean.shape != (c, h, w):
-            raise err(f"mean file has shape {self.mean.shape} but the image is {(c, h, w)} (C, H, W)")
-        mv = self.mean_values
-        if mv and len(mv) not in (1, c):
-            raise err(f"give one mean_value or one per channel ({c}), got {len(mv)}")
-        do_mirror = self.mirror and self._rand(2) == 1
-        h_off = w_off = 0
-        ch, cw = h, w
-        if self.crop:
-            if self.crop > h or self.crop > w:
-                raise err(f"crop_size {self.crop} is larger than the image ({h}x{w})")
-            ch = cw = self.crop
-            if self.phase == "TRAIN":
-                h_off = self._rand(h - self.crop + 1)
-                w_off = self._rand(w - self.crop + 1)
-            else:
-                h_off, w_off = (h - self.crop) // 2, (w - self.crop) // 2
-        x = img[h_off:h_off + ch, w_off:w_off + cw, :].astype(np.float32).transpose(2, 0, 1)
-        if self.mean is not None:
-            x = x - self.mean[:, h_off:h_off + ch, w_off:w_off + cw]
-        elif mv:
-            x = x - np.asarray(mv * (c if len(mv) == 1 else 1), dtype=np.float32)[:, None, None]
-        if self.scale != 1.0:
-            x = x * np.float32(self.scale)
-        if do_mirror:
-            x = x[:, :, ::-1]
-        if out.shape != x.shape:
-            raise err(f"image of shape {(c, h, w)} gives {x.shape} but this batch holds {out.shape}; "
-                      f"images in one batch must share their size (set new_height/new_width)")
-        out[...] = x
+        return DataTransformer(tp, layer.phase, mean, src)
+    except DataError as exc:
+        raise layer.error(str(exc)) from None
 
 
 @register("ImageData")
@@ -142,9 +84,17 @@ class ImageDataLayer(Layer):
             if skip >= len(self.lines):
                 raise self.error(f"rand_skip drew {skip}, but the list has {len(self.lines)} images")
             self.pos = skip
-        self.transform = ImageTransform(self, self.param.transform_param, self.gen)
-        c, h, w = self.transform.out_shape(self._read(self.lines[self.pos][0]))
+        self.transform = _transformer(self, self.param.transform_param)
+        self.rng = np.random.default_rng([seed, int(self.ctx.rank)])   # mirror and crop draws
+        first = self._read(self.lines[self.pos][0])
+        c, h, w = self._check(first, self.lines[self.pos][0])
         return [(self.batch_size, c, h, w), (self.batch_size,)]
+
+    def _check(self, img: np.ndarray, name: str) -> tuple[int, int, int]:
+        try:
+            return self.transform.check(img.shape, f"image '{name}'")
+        except DataError as exc:
+            raise self.error(str(exc)) from None
 
     def _shuffle(self) -> None:
         perm = torch.randperm(len(self.lines), generator=self.gen).tolist()
@@ -163,17 +113,23 @@ class ImageDataLayer(Layer):
             img = cv2.resize(img, (self.new_w, self.new_h))
         if img.ndim == 2:
             img = img[:, :, None]
-        return img
+        return np.ascontiguousarray(img.transpose(2, 0, 1))     # C x H x W, as a Datum holds it
 
     def forward(self):
         data = labels = None
         for i in range(self.batch_size):
             name, label = self.lines[self.pos]
             img = self._read(name)
+            shape = self._check(img, name)
             if data is None:  # Caffe reshapes the batch to its first image
-                data = np.empty((self.batch_size,) + self.transform.out_shape(img), dtype=np.float32)
+                data = np.empty((self.batch_size,) + shape, dtype=np.float32)
                 labels = np.empty((self.batch_size,), dtype=np.float32)
-            self.transform(img, data[i])
+            elif shape != data.shape[1:]:
+                raise self.error(f"image '{name}' gives {shape} but this batch holds "
+                                 f"{data.shape[1:]}; images in one batch must share their size "
+                                 f"(set new_height/new_width)")
+            mirror, ho, wo = self.transform.offsets(1, img.shape, self.rng)
+            self.transform.transform_into(data[i], img, bool(mirror[0]), int(ho[0]), int(wo[0]))
             labels[i] = label
             self.pos += 1
             if self.pos >= len(self.lines):

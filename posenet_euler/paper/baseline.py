@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from ..pose import geometry
-from ..pose.conventions import DEFAULT, from_manifest
-from ..data.labels import canonical_layout
+from ..data.labels import POSE_FRAME, label_pose
 from ..data.lmdb_reader import LmdbReader
+from ..data.manifest import Manifest
 from ..errors import DataError
 from ..files import atomic_write
 from ..pose.metrics import summarize_errors
@@ -34,13 +34,12 @@ def read_labels(lmdb) -> np.ndarray:
     return np.stack(rows)
 
 
-def poses_of(labels: np.ndarray, layout: str, manifest: dict | None) -> tuple[np.ndarray, np.ndarray]:
-    """(positions (N, 3), unit quaternions (N, 4)) of labels in ``layout``."""
-    pos = labels[:, :3]
-    if canonical_layout(layout) == "euler":
-        conv = (from_manifest(manifest) if manifest else None) or DEFAULT
-        return pos, conv.quat_from_label(labels[:, 3:6])
-    return pos, geometry.normalize_quat(labels[:, 3:7])
+def poses_of(labels: np.ndarray, layout: str, manifest: Manifest | None
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """(positions (N, 3), camera-to-world unit quaternions (N, 4)) of labels in ``layout``
+    (:func:`posenet_euler.data.labels.label_pose`, the manifest's convention and dataset)."""
+    conv = manifest.euler_convention() if manifest else None
+    return label_pose(labels, layout, conv, manifest.dataset if manifest else "7scenes")
 
 
 def mean_quaternion(q: np.ndarray) -> np.ndarray:
@@ -52,9 +51,8 @@ def mean_quaternion(q: np.ndarray) -> np.ndarray:
 def mean_pose_baseline(lmdb_dir, out=None) -> dict:
     """Errors on ``test_lmdb`` of always predicting the mean pose of ``train_lmdb``."""
     lmdb_dir = Path(lmdb_dir)
-    mpath = lmdb_dir / "manifest.json"
-    manifest = json.loads(mpath.read_text()) if mpath.is_file() else None
-    layout = (manifest or {}).get("label_layout") or ("euler" if read_labels(
+    manifest = Manifest.find(lmdb_dir)
+    layout = (manifest and manifest.label_layout) or ("euler" if read_labels(
         lmdb_dir / "train_lmdb").shape[1] == 6 else "quaternion")
     train_pos, train_q = poses_of(read_labels(lmdb_dir / "train_lmdb"), layout, manifest)
     test_pos, test_q = poses_of(read_labels(lmdb_dir / "test_lmdb"), layout, manifest)
@@ -64,7 +62,7 @@ def mean_pose_baseline(lmdb_dir, out=None) -> dict:
     summary = summarize_errors(pos_err, ori_err)
     summary.update({"model": "mean_pose_baseline", "lmdb": str(lmdb_dir / "test_lmdb"),
                     "label_layout": layout, "mean_position": mean_pos.tolist(),
-                    "mean_quaternion_wxyz": mean_q.tolist()})
+                    "mean_quaternion_wxyz": mean_q.tolist(), "quaternion_rotation": POSE_FRAME})
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)

@@ -72,35 +72,40 @@ def model_spec(name: str) -> ModelSpec:
 
 
 def lmdb_dir(data_root, scene: str, spec: ModelSpec, euler_seq: str = "ZYX") -> Path:
-    """``data/lmdb/<scene>`` for the paper's 455×256 Euler labels; other sizes, layouts and Euler
-    sequences get a suffix (``synthetic_85x64``, ``fire_quaternion``, ``fire_YXZ``) so every model
-    finds its own."""
-    name = scene
-    if spec.resize != DEFAULT_RESIZE:
-        name += f"_{spec.resize}"
-    if spec.layout != "euler":
-        name += "_quaternion"
-    elif euler_seq != "ZYX":
-        name += f"_{euler_seq}"
-    return Path(data_root) / "lmdb" / name
+    """The scene's LMDB folder for this model (:func:`posenet_euler.data.manifest.lmdb_dir`:
+    ``data/lmdb/<scene>`` for the paper's 455×256 Euler labels, a suffix for anything else)."""
+    from ..data.manifest import lmdb_dir as _lmdb_dir
+    return _lmdb_dir(data_root, scene, spec.layout, spec.resize, euler_seq)
 
 
 def ensure_lmdb(scene: str, spec: ModelSpec, data_root="data", workers: int | None = None,
                 euler_seq: str = "ZYX") -> Path:
-    """Build the scene's LMDB for this model unless a complete one is there."""
-    from ..data.lmdb_writer import BuildOptions, build_scene
+    """The scene's LMDB for this model: an existing build whose manifest has the model's label
+    layout, size and Euler convention (another is an error naming both), else a new one. An
+    existing build needs no scene folder."""
+    from ..data.builds import check_build, ensure_builds
+    from ..data.lmdb_writer import BuildOptions
+    from ..data.manifest import Manifest
     from ..data.scenes import load_scene
+    from ..pose.conventions import for_dataset
 
-    out = lmdb_dir(data_root, scene, spec, euler_seq)
+    out = lmdb_dir(data_root, scene_name(scene), spec, euler_seq)
     if (out / "manifest.json").is_file():
+        check_build(out, spec.layout, spec.resize,
+                    for_dataset(Manifest.read(out).dataset, seq=euler_seq), f"model '{spec.name}'")
         return out
-    log.info(f"Building {out} from scene '{scene}' ({spec.resize}, {spec.layout} labels)")
-    build_scene(load_scene(scene, data_root), out,
-                BuildOptions(layout=spec.layout, resize=spec.resize, workers=workers,
-                             euler_seq=euler_seq),
-                command=f"posenet-euler lmdb {scene} --resize {spec.resize} --layout {spec.layout} "
-                        f"--euler-seq {euler_seq} --out {out}")
+    opts = BuildOptions(layout=spec.layout, resize=spec.resize, workers=workers,
+                        euler_seq=euler_seq)
+    ensure_builds(load_scene(scene, data_root), data_root, [spec.layout], opts, out=out,
+                  needed_by=f"model '{spec.name}'",
+                  command=f"posenet-euler lmdb {scene} --resize {spec.resize} --layout "
+                          f"{spec.layout} --euler-seq {euler_seq} --out {out}")
     return out
+
+
+def scene_name(scene) -> str:
+    """A scene given by name or by folder, as its runs/ and data/lmdb/ entries name it."""
+    return Path(scene).name if os.sep in str(scene) else str(scene)
 
 
 def use_euler_loss(net_param) -> int:
@@ -151,7 +156,7 @@ def prepare(scene: str, model: str, *, runs="runs", data="data", tag: str | None
 
     spec = model_spec(model)
     db = ensure_lmdb(scene, spec, data, workers, euler_seq)
-    scene = Path(scene).name if os.sep in str(scene) else scene
+    scene = scene_name(scene)
     folder = Path(runs) / scene / (model + (f"-{tag}" if tag else ""))
     (folder / "snapshots").mkdir(parents=True, exist_ok=True)
     net = read_net_param(spec.train_val)
