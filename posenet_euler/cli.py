@@ -6,7 +6,7 @@ import sys
 
 from .commands import (baseline, demo, eval, lmdb, plot_log, poses, predict, run, sweep, synth,
                        table1, test, time, train)
-from .errors import PosenetEulerError
+from .errors import PosenetEulerError, TrainingStopped, UsageError
 
 # The command table, in --help order; each module has register(subparsers) and imports what it
 # needs only when it runs, so `posenet-euler --help` stays fast.
@@ -26,19 +26,26 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Run one command. Argument errors print the command's usage (argparse's, and
+    :class:`~posenet_euler.errors.UsageError`); any other error is one ``error:`` line, exit 2; a
+    run stopped by a signal prints where it stopped and how to resume, exit 130."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    prog = f"posenet-euler {args.command}"
     try:
         return int(args.func(args) or 0)
+    except TrainingStopped as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 130
     except (PosenetEulerError, FileNotFoundError, IsADirectoryError, NotADirectoryError) as exc:
         msg = exc if isinstance(exc, PosenetEulerError) else f"{exc.strerror}: {exc.filename}"
-        print(f"posenet-euler {args.command}: error: {msg}", file=sys.stderr)
+        print(f"{prog}: error: {msg}", file=sys.stderr)
         sub = getattr(args, "_parser", None)
-        if sub is not None:
+        if isinstance(exc, UsageError) and sub is not None:
             sub.print_usage(sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"posenet-euler {args.command}: interrupted", file=sys.stderr)
+        print(f"{prog}: interrupted", file=sys.stderr)
         return 130
 
 

@@ -52,7 +52,16 @@ class ConfigError(PosenetEulerError):
     """Invalid command-line or configuration values."""
 
 
+class UsageError(ConfigError):
+    """Arguments that do not go together (the command prints its usage with this one only)."""
+
+
+class TrainingStopped(PosenetEulerError):
+    """A run stopped by a signal before its last iteration; the message says where it stopped,
+    which snapshot it wrote and the command that resumes (exit status 130, no usage)."""
+
+
 __all__ = [
     "PosenetEulerError", "PrototxtError", "ModelFileError", "NetError",
-    "DataError", "SolverError", "ConfigError",
+    "DataError", "SolverError", "ConfigError", "UsageError", "TrainingStopped",
 ]

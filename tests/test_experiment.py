@@ -178,3 +178,92 @@ def test_predict_and_eval_state_the_same_camera_to_world_pose_on_cambridge(tmp_p
     printed = np.array([[float(v) for v in l.split(")")[-1].split()] for l in lines])
     want = np.stack([cols[f"pred_q{c}"] for c in "wxyz"], 1)
     np.testing.assert_allclose(printed, want, atol=2e-5)
+
+
+def _env():
+    import os
+    from pathlib import Path
+    env = {k: v for k, v in os.environ.items() if k != "MAKELEVEL"}
+    repo = str(Path(__file__).resolve().parent.parent)
+    env.update(OMP_NUM_THREADS="1", CUDA_VISIBLE_DEVICES="",
+               PYTHONPATH=repo + os.pathsep + env.get("PYTHONPATH", ""))
+    return env
+
+
+def test_ctrl_c_says_where_it_stopped_and_resume_continues_bitwise(tiny):
+    """SIGINT during `run`: one message (iteration, snapshot, the command that resumes), exit 130,
+    no usage, no evaluation; the printed command continues to the same weights, bit for bit, as
+    an uninterrupted run, then evaluates."""
+    import re
+    import signal
+    import subprocess
+    import sys
+    import time
+    data, runs = tiny
+    base = [sys.executable, "-m", "posenet_euler", "run", "synthetic", "--model",
+            "posenet_euler_small", "--data", str(data), "--runs", str(runs), "--iterations", "6",
+            "--workers", "1"]
+    r = subprocess.run(base + ["--tag", "whole", "--no-eval"], env=_env(), capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    proc = subprocess.Popen(base + ["--tag", "cut"], env=_env(), stderr=subprocess.PIPE, text=True)
+    lines = []
+    try:
+        deadline = time.monotonic() + 200
+        for line in proc.stderr:
+            lines.append(line)
+            if "] Iteration 0 (" in line:      # the first display line, after the test
+                proc.send_signal(signal.SIGINT)
+                break
+            assert time.monotonic() < deadline, "".join(lines)
+        _, rest = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    err = "".join(lines) + rest
+    assert proc.returncode == 130, err[-2000:]
+    assert "usage:" not in err and "error:" not in err
+    last = err.strip().splitlines()[-1]
+    m = re.match(r"posenet-euler run: Stopped at iteration (\d+) of 6; snapshot (\S+); resume "
+                 r"with: (posenet-euler run .* --resume) \(log: ", last)
+    assert m, last
+    cut = runs / "synthetic" / "posenet_euler_small-cut"
+    assert int(m.group(1)) < 6 and m.group(2).endswith(f"_iter_{m.group(1)}.solverstate")
+    assert (cut / "snapshots").is_dir() and not (cut / "summary.json").exists()
+    again = m.group(3).split()[1:]
+    assert again[:4] == ["run", "synthetic", "--model", "posenet_euler_small"] and "--tag" in again
+    r = subprocess.run([sys.executable, "-m", "posenet_euler", *again, "--workers", "1"],
+                       env=_env(), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"Resuming from {m.group(2)}" in r.stderr
+    whole = runs / "synthetic" / "posenet_euler_small-whole"
+    name = "snapshots/posenet_euler_small_iter_6.caffemodel"
+    assert (cut / name).read_bytes() == (whole / name).read_bytes()
+    assert json.loads((cut / "summary.json").read_text())["run"]["iterations"] == 6
+    assert (cut / "train.part1.log").is_file() and "Resuming from" in (cut / "train.log").read_text()
+    assert json.loads((cut / "run.json").read_text())["resumed"][0]["from"] == m.group(2)
+
+
+def test_resume_command_names_make_when_make_started_the_run(monkeypatch):
+    monkeypatch.setenv("MAKELEVEL", "1")
+    assert experiment.resume_command("fire", "posenet_euler", iterations=500) == \
+        "make train SCENE=fire MODEL=posenet_euler ITERS=500 RESUME=1"
+    monkeypatch.delenv("MAKELEVEL")
+    assert experiment.resume_command("fire", "posenet_euler", runs="r") == \
+        "posenet-euler run fire --model posenet_euler --runs r --resume"
+
+
+def test_a_new_run_sets_the_earlier_one_aside(tiny):
+    folder = _small(tiny)
+    old = json.loads((folder / "summary.json").read_text())["created"]
+    folder = _small(tiny)
+    log_text = (folder / "train.log").read_text()
+    assert log_text.count("Starting Optimization") == 1           # not appended to the last
+    previous = list((folder / "previous").iterdir())
+    assert len(previous) == 1
+    kept = previous[0]
+    assert {"summary.json", "train.log", "run.json", "snapshots"} <= {p.name for p in kept.iterdir()}
+    assert json.loads((kept / "summary.json").read_text())["created"] == old
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["run"] == {"model": "posenet_euler_small", "iterations": 3,
+                              "data": "real", "weights": None}

@@ -57,3 +57,26 @@ def test_one_home_for_atomic_writes():
     bad = [str(p.relative_to(PKG)) for p in _modules()
            if p.name != "files.py" and re.search(r"\bos\.replace\(|\bmkstemp\(", p.read_text())]
     assert not bad, f"atomic writes outside posenet_euler/files.py: {bad}"
+
+
+def test_library_never_imports_the_cli():
+    cli_side = {PKG / "cli.py", PKG / "__main__.py", *(PKG / "commands").glob("*.py")}
+    bad = [(str(p.relative_to(PKG)), m) for p in _modules() if p not in cli_side
+           for m in _imports(p)
+           if m in ("posenet_euler.cli", "posenet_euler.__main__")
+           or m.startswith(("posenet_euler.cli.", "posenet_euler.commands"))]
+    assert not bad, f"library modules importing the CLI: {bad}"
+
+
+def test_commands_are_thin():
+    long = {p.name: n for p in (PKG / "commands").glob("*.py")
+            if (n := len(p.read_text().splitlines())) > 120}
+    assert not long, f"command modules over 120 lines (parse arguments, call one function): {long}"
+
+
+def test_no_file_over_450_lines():
+    files = [*_modules(), *PKG.parent.glob("tests/*.py"), *PKG.parent.glob("bench/*.py"),
+             *PKG.parent.glob("converters/*.py")]
+    long = {str(p.relative_to(PKG.parent)): n for p in files
+            if (n := len(p.read_text().splitlines())) > 450}
+    assert not long, f"files over the 450-line limit (docs/DEVELOPING.md): {long}"

@@ -61,12 +61,15 @@ def _cases(tmp: Path):
 
 
 def _check(rows, tmp_path):
+    """Exit 2, one error line, no traceback; the usage only for arguments that do not go
+    together (--weights with --snapshot), not for a runtime error (issue 20)."""
     bad = []
     for argv in rows:
         r = _cli(*argv, cwd=tmp_path)
         err_lines = [line for line in r.stderr.splitlines() if "error:" in line]
+        usage = "--snapshot" in argv and "--weights" in argv
         if (r.returncode != 2 or "Traceback" in r.stderr or len(err_lines) != 1
-                or "usage:" not in r.stderr):
+                or ("usage:" in r.stderr) != usage):
             bad.append((argv[0], [str(a) for a in argv[1:]], r.returncode, r.stderr[-600:]))
     assert not bad, "\n\n".join(map(str, bad))
 
@@ -78,7 +81,7 @@ def test_conflicting_flags_and_missing_solver(tmp_path):
 
 
 @pytest.mark.slow
-def test_every_command_fails_with_one_line_and_usage(tmp_path):
+def test_every_command_fails_with_one_line(tmp_path):
     rows = _cases(tmp_path)
     assert len(rows) >= 20 and {r[0] for r in rows} >= {
         "train", "test", "time", "lmdb", "synth", "run", "baseline", "eval", "table1",

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from posenet_euler import cli, get_solver
-from posenet_euler.commands import train as train_cmd
+from posenet_euler.training import child_argv
 from posenet_euler.fastpath import FastPath, compile_available
 
 from case_utils import write_hdf5_sources
@@ -207,7 +207,7 @@ def test_train_cli_default_is_float32_and_children_get_the_flags():
     assert not FastPath.from_args(args).enabled
     args = p.parse_args(["train", "--solver", "s.prototxt", "--channels-last", "--amp", "fp16",
                          "--cudnn-benchmark"])
-    argv = train_cmd._child_argv(args)
+    argv = child_argv(args.solver, fastpath=FastPath.from_args(args))
     assert {"--channels-last", "--amp=fp16", "--cudnn-benchmark"} <= set(argv)
     again = FastPath.from_args(p.parse_args(["train", *argv]))
     assert again == FastPath.from_args(args)

@@ -1,8 +1,6 @@
 """``posenet-euler baseline``: the error of always predicting the mean training pose."""
 from __future__ import annotations
 
-from pathlib import Path
-
 
 def register(sub):
     p = sub.add_parser("baseline", help="errors of always predicting the mean training pose",
@@ -17,14 +15,8 @@ def register(sub):
 
 
 def run(args) -> int:
-    from ..paper import experiment
-    from ..paper.baseline import mean_pose_baseline
-    from ..paper.evaluate import summary_lines
-
-    spec = experiment.model_spec(args.model)
-    db = experiment.ensure_lmdb(args.scene, spec, args.data)
-    out = Path(args.runs) / Path(args.scene).name / "mean_pose_baseline"
-    s = mean_pose_baseline(db, out)
-    for line in summary_lines(s):
+    from ..paper.baseline import scene_baseline
+    from ..paper.eval_results import summary_lines
+    for line in summary_lines(scene_baseline(args.scene, args.model, args.runs, args.data)):
         print(f"mean pose baseline: {line}")
     return 0

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 from .. import fastpath
-from ..errors import ConfigError
 
 
 def add_run_arguments(p) -> None:
@@ -18,7 +17,9 @@ def register(sub):
     p = sub.add_parser("run", help="train and evaluate one model on one scene (make train)",
                        description="Build the scene's LMDB if missing, train a model of "
                                    "caffe_models/ into runs/<scene>/<model>/, evaluate the last "
-                                   "snapshot on the test split.")
+                                   "snapshot on the test split. An earlier run's files in that "
+                                   "folder move to its previous/ first; Ctrl-C stops with a "
+                                   "snapshot and prints the command that resumes.")
     p.add_argument("scene", help="scene name (data/7scenes/<scene> or data/cambridge/<scene>) or folder")
     p.add_argument("--model", default="posenet_euler", help="a folder of caffe_models/ "
                                                             "(default posenet_euler)")
@@ -27,6 +28,9 @@ def register(sub):
                                               "the Euler loss); default: the prototxt's")
     p.add_argument("--tag", help="suffix of the run folder (runs/<scene>/<model>-<tag>)")
     p.add_argument("--no-eval", action="store_true", help="train only")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in runs/<scene>/<model> from its latest snapshot "
+                        "(exactly, as train --snapshot), then evaluate (make train RESUME=1)")
     add_run_arguments(p)
     p.set_defaults(func=run, _parser=p)
 
@@ -34,14 +38,10 @@ def register(sub):
 def run(args) -> int:
     from ..paper import experiment
 
-    if args.iterations is not None and args.iterations < 1:
-        raise ConfigError("--iterations must be at least 1")
-    r = experiment.prepare(args.scene, args.model, runs=args.runs, data=args.data, tag=args.tag,
-                           iterations=args.iterations, orientation_weight=args.beta,
-                           workers=args.workers)
-    weights = experiment.train(r, weights=args.weights, gpu=args.gpu,
-                               extra=fastpath.to_argv(args))
-    if not args.no_eval:
-        experiment.evaluate_run(r, weights, gpu=args.gpu)
+    r, weights, summary = experiment.run_experiment(
+        args.scene, args.model, runs=args.runs, data=args.data, tag=args.tag,
+        iterations=args.iterations, orientation_weight=args.beta, workers=args.workers,
+        weights=args.weights, gpu=args.gpu, fastpath=fastpath.FastPath.from_args(args),
+        resume=args.resume, evaluate=not args.no_eval)
     print(f"{r.folder}: trained {r.max_iter} iterations -> {weights}")
     return 0

@@ -18,6 +18,7 @@ from ..data.manifest import Manifest
 from ..errors import DataError
 from ..files import atomic_write
 from ..pose.metrics import summarize_errors
+from .run_folder import data_kind
 
 
 def read_labels(lmdb) -> np.ndarray:
@@ -60,7 +61,10 @@ def mean_pose_baseline(lmdb_dir, out=None) -> dict:
     pos_err = geometry.position_error(np.broadcast_to(mean_pos, test_pos.shape), test_pos)
     ori_err = geometry.orientation_error_deg(np.broadcast_to(mean_q, test_q.shape), test_q)
     summary = summarize_errors(pos_err, ori_err)
+    source = manifest.extra.get("source") if manifest else None
     summary.update({"model": "mean_pose_baseline", "lmdb": str(lmdb_dir / "test_lmdb"),
+                    "run": {"model": "mean_pose_baseline", "iterations": None,
+                            "data": data_kind(source) if source else "real"},
                     "label_layout": layout, "mean_position": mean_pos.tolist(),
                     "mean_quaternion_wxyz": mean_q.tolist(), "quaternion_rotation": POSE_FRAME})
     if out is not None:
@@ -68,3 +72,12 @@ def mean_pose_baseline(lmdb_dir, out=None) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def scene_baseline(scene: str, model: str = "posenet_euler", runs="runs", data="data") -> dict:
+    """``posenet-euler baseline``: the mean-pose baseline on the scene's LMDB for ``model``
+    (built if missing), written to ``runs/<scene>/mean_pose_baseline/summary.json``."""
+    from . import experiment
+    spec = experiment.model_spec(model)
+    db = experiment.ensure_lmdb(scene, spec, data)
+    return mean_pose_baseline(db, Path(runs) / experiment.scene_name(scene) / "mean_pose_baseline")

@@ -1,18 +1,21 @@
 """One experiment of the paper: scene → LMDB → train a model of caffe_models/ → evaluate.
 
-A run lives in ``runs/<scene>/<model>[-<tag>]/``: the resolved ``train_val.prototxt`` and
-``solver.prototxt`` that were trained, ``deploy.prototxt``, ``train.log`` (Caffe's format),
-``snapshots/``, ``run.json`` (what ran: scene, model, LMDB, weights, git commit, command) and the
-evaluation's ``summary.json`` / ``per_frame.csv`` / plots.  Each model folder may carry a
-``model.json`` naming the label layout and image size its LMDB needs.
+:func:`run_experiment` is ``posenet-euler run`` / ``make train``: :func:`prepare` writes the run
+folder (:mod:`.run_folder`; an earlier run's files are set aside first) whose solver and net point
+at the scene's LMDB (:func:`ensure_lmdb`), :func:`train` runs :func:`posenet_euler.training.train`
+on it with the log in ``train.log``, :func:`evaluate_run` evaluates the last snapshot into the
+folder. A run stopped by Ctrl-C raises :class:`~posenet_euler.errors.TrainingStopped` naming the
+snapshot and the command that resumes; ``resume=True`` continues from the latest snapshot exactly
+(``train --snapshot``) and then evaluates as a finished run does. Each model folder of
+caffe_models/ may carry a ``model.json`` naming the label layout and image size its LMDB needs.
 """
 from __future__ import annotations
 
 import datetime as _dt
+import difflib
 import json
 import math
 import os
-import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,8 +24,9 @@ from google.protobuf import text_format
 
 from .. import log
 from ..caffe.io import read_net_param, read_solver_param
-from ..errors import ConfigError
+from ..errors import ConfigError, TrainingStopped, UsageError
 from ..files import atomic_write
+from .run_folder import Run, data_kind, git_commit, record_resume, set_aside
 
 DEFAULT_RESIZE = "455x256"
 
@@ -61,7 +65,10 @@ def model_spec(name: str) -> ModelSpec:
     folder = models_root() / name
     if not (folder / "train_val.prototxt").is_file():
         known = sorted(p.name for p in models_root().iterdir() if (p / "train_val.prototxt").is_file())
-        raise ConfigError(f"model '{name}': no {folder}/train_val.prototxt (models: {', '.join(known)})")
+        close = difflib.get_close_matches(name, known, n=1)
+        hint = f"did you mean '{close[0]}'? " if close else ""
+        raise ConfigError(f"model '{name}': no {folder}/train_val.prototxt ({hint}models: "
+                          f"{', '.join(known)})")
     spec = ModelSpec(name, folder)
     meta = folder / "model.json"
     if meta.is_file():
@@ -120,44 +127,24 @@ def use_euler_loss(net_param) -> int:
     return n
 
 
-def git_commit() -> str | None:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
-                             cwd=Path(__file__).resolve().parents[2])
-        return out.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
-@dataclass
-class Run:
-    scene: str
-    spec: ModelSpec
-    folder: Path
-    lmdb: Path
-    max_iter: int
-
-    @property
-    def solver(self) -> Path:
-        return self.folder / "solver.prototxt"
-
-    @property
-    def final_weights(self) -> Path:
-        return self.folder / "snapshots" / f"{self.spec.name}_iter_{self.max_iter}.caffemodel"
-
-
 def prepare(scene: str, model: str, *, runs="runs", data="data", tag: str | None = None,
             iterations: int | None = None, position_weight: float = 1.0,
             orientation_weight: float | None = None, seed: int | None = None,
-            workers: int | None = None, euler_seq: str = "ZYX", euler_loss: bool = False) -> Run:
-    """Write a run folder whose solver and net point at the scene's LMDB."""
+            workers: int | None = None, euler_seq: str = "ZYX", euler_loss: bool = False,
+            weights: str | None = None, resume: bool = False) -> Run:
+    """Write a run folder whose solver and net point at the scene's LMDB, after setting an
+    earlier run's files aside (:func:`.run_folder.set_aside`; ``resume`` keeps its snapshots)."""
     from ..data.lmdb_reader import LmdbReader
+    from ..data.manifest import Manifest
     from .net_edits import set_loss_weights, retarget_data
 
     spec = model_spec(model)
     db = ensure_lmdb(scene, spec, data, workers, euler_seq)
     scene = scene_name(scene)
     folder = Path(runs) / scene / (model + (f"-{tag}" if tag else ""))
+    if resume and not (folder / "run.json").is_file():
+        raise ConfigError(f"{folder}: no run to resume (no run.json); start it without --resume")
+    set_aside(folder, resume=resume)
     (folder / "snapshots").mkdir(parents=True, exist_ok=True)
     net = read_net_param(spec.train_val)
     retarget_data(net, str(db / "train_lmdb"), str(db / "test_lmdb"), str(db / "mean.binaryproto"))
@@ -186,35 +173,37 @@ def prepare(scene: str, model: str, *, runs="runs", data="data", tag: str | None
         del solver.test_iter[:]
         solver.test_iter.append(max(1, math.ceil(n_test / test_batch[0])))
     atomic_write(folder / "solver.prototxt", text_format.MessageToString(solver))
-    info = {"scene": scene, "model": model, "lmdb": str(db), "label_layout": spec.layout,
-            "resize": spec.resize, "max_iter": solver.max_iter, "base_lr": solver.base_lr,
-            "solver_type": solver.type, "position_weight": position_weight,
+    run = Run(scene, spec, folder, db, solver.max_iter)
+    if resume:
+        return run
+    source = Manifest.read(db).extra.get("source")
+    info = {"scene": scene, "model": model, "data": data_kind(source) if source else "real",
+            "lmdb": str(db), "label_layout": spec.layout, "resize": spec.resize,
+            "max_iter": solver.max_iter, "base_lr": solver.base_lr, "solver_type": solver.type,
+            "weights": weights, "position_weight": position_weight,
             "orientation_weight": orientation_weight, "euler_seq": euler_seq,
             "orientation_loss": "EulerLoss" if euler_loss else "EuclideanLoss",
             "git_commit": git_commit(),
             "command": " ".join(sys.argv), "created": _dt.datetime.now().isoformat(timespec="seconds")}
     atomic_write(folder / "run.json", json.dumps(info, indent=2) + "\n")
-    return Run(scene, spec, folder, db, solver.max_iter)
+    return run
 
 
-def train(run: Run, weights: str | None = None, gpu: str | None = None,
-          extra: list[str] | tuple = ()) -> Path:
-    """``posenet-euler train`` on the run's solver, logging to ``train.log`` too; ``extra``: more
-    train flags (the fast paths, :func:`posenet_euler.fastpath.to_argv`)."""
-    from ..cli import main as cli_main
+def train(run: Run, weights: str | None = None, gpu: str | None = None, fastpath=None,
+          snapshot: str | None = None, resume_command: str | None = None) -> Path:
+    """:func:`posenet_euler.training.train` on the run's solver, its log in ``train.log`` too;
+    returns the final weights. Stopped by a signal: :class:`TrainingStopped` (where it stopped,
+    the snapshot, ``resume_command``)."""
+    from ..training import stopped_message, train as _train
 
-    argv = ["train", "--solver", str(run.solver), "--progress_seconds", "30", *extra]
-    if weights:
-        argv += ["--weights", weights]
-    if gpu is not None and gpu != "":
-        argv += ["--gpu", str(gpu)]
-    logf = log.add_file(run.folder / "train.log")
+    logf = log.add_file(run.log)
     try:
-        rc = cli_main(argv)
+        res = _train(str(run.solver), weights=weights, snapshot=snapshot, gpu=gpu,
+                     progress_seconds=30.0, fastpath=fastpath, resume_hint=resume_command)
     finally:
         log.remove_file(logf)
-    if rc != 0:
-        raise ConfigError(f"training {run.folder} failed (exit {rc}); see {run.folder / 'train.log'}")
+    if res.stopped_early:
+        raise TrainingStopped(stopped_message(res, resume_command) + f" (log: {run.log})")
     if not run.final_weights.is_file():
         raise ConfigError(f"training {run.folder} ended without {run.final_weights}")
     return run.final_weights
@@ -222,16 +211,69 @@ def train(run: Run, weights: str | None = None, gpu: str | None = None,
 
 def evaluate_run(run: Run, weights: Path | None = None, gpu: str | None = None,
                  plots: bool = True) -> dict:
+    """Evaluate the run's weights on its test LMDB into the run folder; the summary names the
+    model, the iterations and the data (real or synthetic) it was trained on."""
     from ..devices import select_device
     from .evaluate import evaluate, summary_lines, write_results
 
     res = evaluate(run.folder / "deploy.prototxt", str(weights or run.final_weights),
                    run.lmdb / "test_lmdb", label=run.spec.layout,
                    device=select_device(gpu, quiet=True))
+    try:
+        info = json.loads((run.folder / "run.json").read_text())
+    except (OSError, ValueError):
+        info = {}
+    res.summary["run"] = {"model": run.spec.name, "iterations": run.max_iter,
+                          "data": info.get("data", "real"), "weights": info.get("weights")}
     summary = write_results(res, run.folder, plots=plots)
     for line in summary_lines(summary):
         log.info(f"{run.scene}/{run.folder.name}: {line}")
     return summary
+
+
+def resume_command(scene: str, model: str, tag: str | None = None, runs="runs",
+                   data="data", iterations: int | None = None, gpu: str | None = None) -> str:
+    """The command that resumes a run: ``make train ... RESUME=1`` when make started it (make
+    sets MAKELEVEL), else ``posenet-euler run ... --resume``."""
+    if os.environ.get("MAKELEVEL"):
+        extra = "".join(f" {k}={v}" for k, v in (("ITERS", iterations), ("GPU", gpu))
+                        if v is not None and v != "")
+        extra += "".join(f" {k}={v}" for k, v, d in (("RUNS", runs, "runs"), ("DATA", data, "data"))
+                         if str(v) != d)
+        return f"make train SCENE={scene} MODEL={model}{extra} RESUME=1"
+    flags = [f"--model {model}"] + [f"--{k} {v}" for k, v in (
+        ("tag", tag), ("runs", runs if str(runs) != "runs" else None),
+        ("data", data if str(data) != "data" else None), ("iterations", iterations),
+        ("gpu", gpu)) if v is not None and v != ""]
+    return f"posenet-euler run {scene} {' '.join(flags)} --resume"
+
+
+def run_experiment(scene: str, model: str, *, runs="runs", data="data", tag: str | None = None,
+                   iterations: int | None = None, orientation_weight: float | None = None,
+                   workers: int | None = None, weights: str | None = None,
+                   gpu: str | None = None, fastpath=None, resume: bool = False,
+                   evaluate: bool = True) -> tuple[Run, Path, dict | None]:
+    """``posenet-euler run``: (run, final weights, evaluation summary or None)."""
+    if iterations is not None and iterations < 1:
+        raise UsageError("--iterations must be at least 1")
+    if resume and weights:
+        raise UsageError("--resume continues from the run's latest snapshot; --weights starts a "
+                         "new run: give one of them")
+    r = prepare(scene, model, runs=runs, data=data, tag=tag, iterations=iterations,
+                orientation_weight=orientation_weight, workers=workers, weights=weights,
+                resume=resume)
+    snapshot = None
+    if resume:
+        snapshot = r.latest_snapshot()
+        if snapshot is None:
+            raise ConfigError(f"{r.folder}: no snapshot in {r.prefix.parent} to resume from; "
+                              f"start the run without --resume")
+        record_resume(r, snapshot, " ".join(sys.argv))
+    again = resume_command(scene_name(scene), model, tag, runs, data, iterations, gpu)
+    final = train(r, weights=weights, gpu=gpu, fastpath=fastpath, snapshot=snapshot,
+                  resume_command=again)
+    summary = evaluate_run(r, final, gpu=gpu) if evaluate else None
+    return r, final, summary
 
 
 def comparison_table(rows: list[tuple[str, dict]], baseline: dict | None = None) -> str:
