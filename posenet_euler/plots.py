@@ -16,7 +16,10 @@ import numpy as np
 
 from .files import atomic_path
 
-EVAL_PLOTS = ("errors_per_frame.png", "errors_cdf.png", "trajectory_xy.png")
+EVAL_PLOTS = ("errors_per_frame.png", "errors_cdf.png", "trajectory.png")
+# A training log's losses span this ratio before the y axis turns logarithmic: the first
+# iterations of the paper nets start at ~1e4 and fall to ~1e2, which a linear axis flattens.
+LOG_SCALE_RATIO = 100.0
 
 
 def _figure(rows: int = 1, cols: int = 1, size=(8.0, 4.5)):
@@ -95,21 +98,34 @@ def plot_error_cdf(pos_err, ori_err, path, title: str | None = None) -> Path:
     return _save(fig, path)
 
 
+def trajectory_plane(xyz) -> tuple[int, int]:
+    """The two world axes along which the positions spread most, in axis order: a top view for a
+    camera moving at nearly one height (x-y in a z-up world, x-z in 7-Scenes' y-down world)."""
+    spread = np.nanstd(np.asarray(xyz, float).reshape(-1, 3), axis=0)
+    a, b = sorted(np.argsort(-spread, kind="stable")[:2])
+    return int(a), int(b)
+
+
 def plot_trajectory(true_xyz, pred_xyz, path, title: str | None = None, starts=()) -> Path:
-    """The test trajectory seen from above (x-y): ground truth against the predictions; the
-    ground-truth line is broken at ``starts`` so separate sequences are not joined."""
+    """The test trajectory in the plane of its two axes of largest spread
+    (:func:`trajectory_plane`), named in the title and the axis labels: ground truth against the
+    predictions; the ground-truth line is broken at ``starts`` so sequences are not joined."""
     t, p = np.asarray(true_xyz, float), np.asarray(pred_xyz, float)
+    i, j = trajectory_plane(t)
+    names = "xyz"
     fig, ax = _figure(1, 1, (6.5, 6.0))
     a = ax[0, 0]
-    line = np.insert(t[:, :2], list(starts), np.nan, axis=0) if len(starts) else t[:, :2]
+    pts = t[:, [i, j]]
+    line = np.insert(pts, list(starts), np.nan, axis=0) if len(starts) else pts
     a.plot(line[:, 0], line[:, 1], "-", lw=1.2, color="k", label="ground truth")
-    a.plot(p[:, 0], p[:, 1], ".", ms=3, color="tab:red", alpha=0.7, label="predicted")
-    a.set_xlabel("x (m)")
-    a.set_ylabel("y (m)")
+    a.plot(p[:, i], p[:, j], ".", ms=3, color="tab:red", alpha=0.7, label="predicted")
+    a.set_xlabel(f"{names[i]} (m)")
+    a.set_ylabel(f"{names[j]} (m)")
     a.set_aspect("equal", adjustable="datalim")
     a.grid(alpha=0.3)
     a.legend(fontsize=8)
-    a.set_title(title or "Trajectory from above")
+    a.set_title(f"{title or 'Trajectory'}: world {names[i]}-{names[j]} plane (the two axes of "
+                f"largest spread)", fontsize=9)
     return _save(fig, path)
 
 
@@ -123,8 +139,7 @@ def evaluation_plots(res, out) -> list[str]:
                           "Orientation and position errors of the test frames" + tag, starts)
     plot_error_cdf(res.position_errors, res.orientation_errors, out / EVAL_PLOTS[1],
                    "Cumulative error distributions" + tag)
-    plot_trajectory(res.true_pos, res.pred_pos, out / EVAL_PLOTS[2], "Trajectory from above" + tag,
-                    starts)
+    plot_trajectory(res.true_pos, res.pred_pos, out / EVAL_PLOTS[2], "Trajectory" + tag, starts)
     return list(EVAL_PLOTS)
 
 
@@ -203,8 +218,26 @@ def log_title(path) -> str:
     return stem
 
 
+def log_series(lg: TrainingLog) -> list[tuple[str, list, list, str]]:
+    """(label, iterations, values, style) of everything a log's panel draws: the displayed
+    (smoothed) training loss, each train output, each test output, labelled train / test."""
+    out = []
+    if lg.iterations:
+        out.append(("train loss (smoothed)", lg.iterations, lg.loss, "train-loss"))
+    out += [(f"train {name}", its, vals, "train") for name, (its, vals) in lg.train_outputs.items()]
+    out += [(f"test {name}", its, vals, "test") for name, (its, vals) in lg.test_outputs.items()]
+    return out
+
+
+def wants_log_scale(values, ratio: float = LOG_SCALE_RATIO) -> bool:
+    """Whether positive values span more than ``ratio`` (the y axis is then logarithmic)."""
+    v = np.asarray([x for x in values if np.isfinite(x) and x > 0], float)
+    return v.size > 1 and v.max() > ratio * v.min()
+
+
 def plot_training_logs(logs, path) -> Path:
-    """Fig. 2: one panel per (title, TrainingLog): loss, its terms and any test outputs."""
+    """Fig. 2: one panel per (title, TrainingLog): loss, its terms and any test outputs, train
+    and test series labelled; a log-scale y axis when the values span more than 100x."""
     logs = list(logs)
     n = max(len(logs), 1)
     cols = 1 if n == 1 else 2
@@ -215,23 +248,28 @@ def plot_training_logs(logs, path) -> Path:
             a.set_visible(False)
             continue
         title, lg = logs[i]
-        if lg.iterations:
-            a.plot(lg.iterations, lg.loss, lw=1.4, color="k", label="loss")
-        for name, (its, vals) in lg.train_outputs.items():
-            a.plot(its, vals, lw=0.8, alpha=0.8, label=name)
-        for name, (its, vals) in lg.test_outputs.items():
-            a.plot(its, vals, "o--", ms=3, lw=0.8, label=f"test {name}")
-        if not (lg.iterations or lg.test_outputs):
+        series = log_series(lg)
+        for label, its, vals, style in series:
+            if style == "train-loss":
+                a.plot(its, vals, lw=1.4, color="k", label=label)
+            elif style == "train":
+                a.plot(its, vals, lw=0.8, alpha=0.8, label=label)
+            else:
+                a.plot(its, vals, "o--", ms=3, lw=0.8, label=label)
+        if not series:
             a.text(0.5, 0.5, "no iterations in the log", ha="center", va="center",
                    transform=a.transAxes)
+        log_y = wants_log_scale([v for _, _, vals, _ in series for v in vals])
+        if log_y:
+            a.set_yscale("log")
         a.set_title(title)
         a.set_xlabel("iteration")
-        a.set_ylabel("training loss")
+        a.set_ylabel("loss" + (" (log scale)" if log_y else ""))
         a.grid(alpha=0.3)
-        if lg.iterations or lg.train_outputs or lg.test_outputs:
+        if series:
             a.legend(fontsize=7, loc="upper right")
     return _save(fig, path)
 
 
-__all__ = ["EVAL_PLOTS", "TrainingLog", "sequence_starts", "new_figure", "save_figure", "parse_training_log", "plot_training_logs", "log_title",
+__all__ = ["EVAL_PLOTS", "TrainingLog", "log_series", "wants_log_scale", "trajectory_plane", "sequence_starts", "new_figure", "save_figure", "parse_training_log", "plot_training_logs", "log_title",
            "plot_errors_per_frame", "plot_error_cdf", "plot_trajectory", "evaluation_plots"]

@@ -84,3 +84,25 @@ def test_plot_of_an_empty_log(tmp_path):
     assert plots.plot_training_logs([("empty", lg)], tmp_path / "e.png").is_file()
     with pytest.raises(FileNotFoundError):
         plots.parse_training_log(tmp_path / "nope.log")
+
+
+def test_training_log_series_are_labelled_and_wide_ranges_get_a_log_axis():
+    lg = plots.parse_training_log([
+        "I1215 01:00:00.000000  1 solver.py:1] Iteration 0 (0 iter/s, 0s/20 iters), loss = 15547",
+        "I1215 01:00:00.000000  1 solver.py:1]     Train net output #0: loss3 = 15000",
+        "I1215 01:00:00.000000  1 solver.py:1] Iteration 20, Testing net (#0)",
+        "I1215 01:00:00.000000  1 solver.py:1]     Test net output #0: loss3 = 900",
+        "I1215 01:00:00.000000  1 solver.py:1] Iteration 20 (1 iter/s, 20s/20 iters), loss = 612",
+        "I1215 01:00:00.000000  1 solver.py:1]     Train net output #0: loss3 = 40"])
+    labels = [s[0] for s in plots.log_series(lg)]
+    assert labels == ["train loss (smoothed)", "train loss3", "test loss3"]
+    assert plots.wants_log_scale([15547, 612, 40]) and not plots.wants_log_scale([15547, 612])
+    assert not plots.wants_log_scale([0.0, 5.0]) and not plots.wants_log_scale([])
+
+
+def test_trajectory_plane_is_the_floor_in_either_world():
+    rng = np.random.default_rng(0)
+    z_up = np.stack([rng.uniform(-5, 5, 50), rng.uniform(-4, 4, 50), 1.5 + 0.05 * rng.normal(size=50)], 1)
+    assert plots.trajectory_plane(z_up) == (0, 1)                 # x-y: seen from above
+    y_down = z_up[:, [1, 2, 0]]                                   # 7-Scenes: y is the vertical
+    assert plots.trajectory_plane(y_down) == (0, 2)               # x-z, not the x-y side view

@@ -6,7 +6,7 @@ import pytest
 
 from posenet_euler.pose import geometry
 from posenet_euler.cli import main
-from posenet_euler.commands.poses import load_scene_poses
+from posenet_euler.paper.poses import load_scene_poses
 from posenet_euler.pose.conventions import DEFAULT, EulerConvention
 from posenet_euler.data import labels
 from posenet_euler.data.scenes import scene_rotations
@@ -124,3 +124,24 @@ def test_not_a_scene_is_a_one_line_error(tmp_path, capsys):
 def test_bad_sequence_is_rejected_by_argparse(tmp_path):
     with pytest.raises(SystemExit):
         main(["poses", str(tmp_path), "--euler-seq", "ZZX"])
+
+
+def test_png_goes_beside_the_data_not_the_working_directory(tmp_path, capsys, monkeypatch):
+    scene = write_7scenes(tmp_path / "spin", turn(36), turn(12))
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    assert main(["poses", str(scene)]) == 0
+    png = scene / "poses_ZYX_camera-to-world.png"
+    assert f"wrote {png}" in capsys.readouterr().out
+    assert png.read_bytes()[:4] == b"\x89PNG" and not list(work.iterdir())
+
+
+def test_histograms_span_the_datas_range():
+    from posenet_euler.pose.report import histogram_edges
+    e = histogram_edges(np.linspace(-20.0, 20.0, 50))        # the synthetic hall's headings
+    assert e[0] == pytest.approx(-22.0) and e[-1] == pytest.approx(22.0) and len(e) == 23
+    assert np.diff(e).max() <= 2.0 + 1e-9
+    full = histogram_edges(np.linspace(-179.0, 179.5, 500))
+    assert (full[0], full[-1]) == (-180.0, 180.0) and np.diff(full).max() <= 5.0 + 1e-9
+    assert histogram_edges(np.linspace(80, 89.9, 9), (-90.0, 90.0))[-1] == 90.0

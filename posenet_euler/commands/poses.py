@@ -1,18 +1,8 @@
-"""``posenet-euler poses SCENE``: how the scene's rotations look as Euler labels, per split.
-
-Prints, for every split, each angle's range, the share of consecutive frames that jump across the
-+-180 deg wrap and the share of frames near gimbal lock, and writes a histogram PNG. Poses only:
-images are neither decoded nor needed beyond what the scene reader checks.
-"""
+"""``posenet-euler poses SCENE``: how the scene's rotations look as Euler labels, per split
+(:func:`posenet_euler.paper.poses.scene_poses`)."""
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
-from ..pose.conventions import ROTATIONS, SEQUENCES, for_dataset
-from ..data.scenes import scene_rotations
-from ..errors import DataError
-from ..files import atomic_write
+from ..pose.conventions import ROTATIONS, SEQUENCES
 
 
 def register(sub):
@@ -35,45 +25,19 @@ def register(sub):
     p.add_argument("--gimbal-deg", type=float, default=15.0,
                    help="a frame counts as near gimbal lock within this many degrees (default 15)")
     p.add_argument("--png", default=None,
-                   help="histogram PNG (default: ./<scene>_euler_<SEQ>.png)")
+                   help="histogram PNG (default: beside the data, "
+                        "<scene folder>/poses_<SEQ>_<rotation>.png)")
     p.add_argument("--json", default=None, help="also write the reports as JSON here")
     p.set_defaults(func=run, _parser=p)
     return p
 
 
-def load_scene_poses(name_or_path, data=None):
-    """The scene with whichever split files it has (the LMDB build needs both; a report does not)."""
-    from ..data import scenes
-    name, kind, folder = scenes.locate_scene(name_or_path, data)
-    files = ({"train": "TrainSplit.txt", "test": "TestSplit.txt"} if kind == "7scenes"
-             else {"train": "dataset_train.txt", "test": "dataset_test.txt"})
-    splits = tuple(s for s in scenes.SPLITS if (Path(folder) / files[s]).is_file())
-    reader = scenes.read_7scenes if kind == "7scenes" else scenes.read_cambridge
-    scene = reader(folder, splits=splits)
-    scene.name = name
-    return scene
-
-
 def run(args) -> int:
-    from ..pose.report import format_report, plot_histograms, pose_report
-
-    scene = load_scene_poses(args.scene, args.data)
-    conv = for_dataset(scene.kind, seq=args.euler_seq, rotation=args.rotation)
-    rots, seqs = scene_rotations(scene)
-    if not rots:
-        raise DataError(f"{scene.root}: no frames in any split")
-    reports, angles = {}, {}
-    for split, R in rots.items():
-        angles[split] = conv.label_from_matrix(R)
-        reports[split] = pose_report(R, conv, gimbal_deg=args.gimbal_deg, sequences=seqs[split])
-        for line in format_report(reports[split], title=f"{scene.name} {split}"):
-            print(line)
-    png = Path(args.png) if args.png else Path(f"{scene.name}_euler_{conv.seq}.png")
-    plot_histograms(angles, png, conv, title=f"{scene.name}: {conv.describe()}")
-    print(f"wrote {png}")
-    if args.json:
-        doc = {"scene": scene.name, "dataset": scene.kind, "source": str(Path(scene.root).resolve()),
-               "splits": reports}
-        atomic_write(Path(args.json), json.dumps(doc, indent=2) + "\n")
-        print(f"wrote {args.json}")
+    from ..paper.poses import scene_poses
+    rep = scene_poses(args.scene, args.data, euler_seq=args.euler_seq, rotation=args.rotation,
+                      gimbal_deg=args.gimbal_deg, png=args.png, json_path=args.json)
+    for line in rep.lines:
+        print(line)
+    for path in rep.written:
+        print(f"wrote {path}")
     return 0

@@ -24,8 +24,9 @@ from .. import log
 from ..errors import ConfigError
 from ..files import atomic_write
 
+# trajectory_xy.png: the trajectory plot's name before its plane was chosen from the data.
 RESULTS = ("summary.json", "per_frame.csv", "errors_per_frame.png", "errors_cdf.png",
-           "trajectory_xy.png")
+           "trajectory.png", "trajectory_xy.png")
 PREVIOUS = "previous"
 
 

@@ -141,10 +141,22 @@ def format_report(report: dict, title: str | None = None) -> list[str]:
     return lines
 
 
+def histogram_edges(values, domain=(-180.0, 180.0), bins_deg: float = 5.0) -> np.ndarray:
+    """Bin edges (degrees) spanning ``values`` plus one bin each side, within ``domain``: at
+    least 20 bins, none wider than ``bins_deg``."""
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)]
+    lo, hi = (float(v.min()), float(v.max())) if v.size else domain
+    width = max(min(bins_deg, (hi - lo) / 20.0), 1e-3)
+    lo, hi = max(domain[0], lo - width), min(domain[1], hi + width)
+    return np.linspace(lo, hi, max(2, int(np.ceil((hi - lo) / width)) + 1))
+
+
 def plot_histograms(angles, path, convention: EulerConvention = DEFAULT,
                     title: str | None = None, bins_deg: float = 5.0):
     """PNG histogram of the three label angles, one panel each; ``angles`` is (N, 3) or
-    {label: (N, 3)} (e.g. per split, drawn over each other). Written atomically."""
+    {label: (N, 3)} (e.g. per split, drawn over each other). Each panel spans the data's range
+    (within the angle's domain), in at least 20 bins of at most ``bins_deg``. Written atomically."""
     from ..plots import new_figure, save_figure
 
     sets = angles if isinstance(angles, dict) else {None: angles}
@@ -153,8 +165,11 @@ def plot_histograms(angles, path, convention: EulerConvention = DEFAULT,
     scale = 1.0 if convention.degrees else np.pi / 180.0
     middle = (0.0, 180.0) if convention.proper else (-90.0, 90.0)
     for k, ax in enumerate(axes[0]):
-        lo, hi = middle if k == 1 else (-180.0, 180.0)
-        edges = np.arange(lo, hi + bins_deg / 2, bins_deg) * scale
+        dom_lo, dom_hi = middle if k == 1 else (-180.0, 180.0)
+        vals = np.concatenate([np.asarray(a, np.float64).reshape(-1, 3)[:, k]
+                               for a in sets.values()]) / scale
+        edges = histogram_edges(vals, (dom_lo, dom_hi), bins_deg) * scale
+        lo, hi = edges[0] / scale, edges[-1] / scale
         for label, a in sets.items():
             a = np.asarray(a, dtype=np.float64).reshape(-1, 3)
             ax.hist(a[:, k], bins=edges, alpha=0.6 if len(sets) > 1 else 0.9, label=label)
