@@ -3,11 +3,17 @@
 #   make test               the whole test suite (CI runs this)
 #   make demo               synthetic scene -> LMDB -> both small nets -> comparison (CPU, minutes)
 #   make lmdb SCENE=fire    LMDBs of a scene (Euler and quaternion labels, 455x256, mean image)
-#   make train SCENE=fire MODEL=posenet_euler [WEIGHTS=googlenet.caffemodel] [GPU=0]
+#   make train SCENE=fire MODEL=posenet_euler [ITERS=N] [WEIGHTS=googlenet.caffemodel] [GPU=0]
+#                           [RESUME=1]  RESUME=1 continues the run from its latest snapshot
 #   make reproduce SCENE=fire   LMDB -> Euler net and quaternion baseline -> eval
-#   make table1             the paper's Table 1 beside every run found in runs/
+#   make table1             prints the paper's Table 1 beside every run found in runs/ (trains
+#                           nothing; REPRODUCE=1 first reproduces each paper scene in data/
+#                           that lacks results)
 #   make sweep              β / w2 sensitivity of both losses (small nets)
 #   make bench              benchmarks -> bench/results.json
+# ITERS overrides the solver's max_iter (the paper nets: 30000). CPU cost measured on 2 cores:
+#   full GoogLeNet net, batch 64: ~22 s/iteration (30000 ~ 7.5 days); small nets (batch 64,
+#   64x64 crops): see README "Training cost". No GPU figure has been measured here.
 # TORCH picks the PyTorch build: on a CUDA machine, e.g.
 #   make install TORCH="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu128"
 
@@ -21,6 +27,8 @@ MODEL    ?= posenet_euler
 WEIGHTS  ?=
 GPU      ?=
 ITERS    ?=
+RESUME   ?=
+REPRODUCE ?=
 JOBS     ?= 2
 DATA     ?= data
 RUNS     ?= runs
@@ -43,7 +51,7 @@ ITERFLAG = $(if $(ITERS),--iterations $(ITERS))
 .PHONY: help install test test-fast demo synth lmdb train reproduce table1 sweep bench clean
 
 help:
-	@sed -n '2,13p' Makefile
+	@sed -n '2,19p' Makefile
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -74,22 +82,25 @@ lmdb: $(STAMP) $(if $(filter synthetic,$(SCENE)),synth)
 
 train: $(STAMP) $(if $(filter synthetic,$(SCENE)),synth)
 	$(CLI) run $(SCENE) --model $(MODEL) --data $(DATA) --runs $(RUNS) $(GPUFLAG) $(ITERFLAG) \
-	    $(if $(WEIGHTS),--weights $(WEIGHTS)) \
+	    $(if $(WEIGHTS),--weights $(WEIGHTS)) $(if $(RESUME),--resume) \
 	    $(if $(findstring quaternion,$(MODEL)),--beta $(BETA))
 
+# Both label layouts' LMDBs from one decode of each image (kept when already built), then both nets.
 reproduce: $(STAMP) $(if $(filter synthetic,$(SCENE)),synth)
+	$(CLI) lmdb $(SCENE) --data $(DATA) --layout euler,quaternion --missing
 	$(MAKE) train SCENE=$(SCENE) MODEL=posenet_euler
 	$(MAKE) train SCENE=$(SCENE) MODEL=posenet_quaternion
 	$(CLI) baseline $(SCENE) --data $(DATA) --runs $(RUNS)
 
-# Every paper scene whose data is present and whose runs lack a summary gets reproduced.
+# Prints only. With REPRODUCE=1, every paper scene whose data is present and whose runs lack a
+# summary is reproduced first (30000 iterations per net unless ITERS says otherwise).
 table1: $(STAMP)
-	@for s in $(PAPER_SCENES); do \
+	@$(if $(REPRODUCE),for s in $(PAPER_SCENES); do \
 	  if [ -d $(DATA)/7scenes/$$s ] || [ -d $(DATA)/cambridge/$$s ]; then \
 	    [ -f $(RUNS)/$$s/posenet_euler/summary.json ] && [ -f $(RUNS)/$$s/posenet_quaternion/summary.json ] \
 	      || $(MAKE) reproduce SCENE=$$s || exit 1; \
 	  fi; \
-	done
+	done,:)
 	$(CLI) table1 --runs $(RUNS)
 
 sweep: $(STAMP) synth

@@ -58,8 +58,8 @@ def test_resolve_by_name_env_and_path(tmp_path, seven, cam, monkeypatch):
 
 
 @pytest.mark.parametrize("name,words", [
-    ("fire", "Microsoft Research 7-Scenes dataset page"),
-    ("KingsCollege", "University of Cambridge, Cambridge Landmarks (PoseNet) dataset page"),
+    ("fire", "7-Scenes is published at https://www.microsoft.com/en-us/research/project/"),
+    ("KingsCollege", "Cambridge Landmarks is published at http://mi.eng.cam.ac.uk/projects/"),
 ])
 def test_missing_scene_says_where_and_what(tmp_path, name, words):
     with pytest.raises(DataError) as ei:
@@ -192,3 +192,19 @@ def test_scene_rotations_are_camera_to_world(seven, cam):
     f = c.frames["test"][1]
     np.testing.assert_allclose(rots["test"][1], geometry.quat_to_matrix(f.quat).T, atol=1e-12)
     assert list(seqs["test"]) == ["seq3", "seq3"]
+
+
+def test_a_missing_scene_names_a_close_one_and_where_the_data_is_published(tmp_path):
+    from posenet_euler.data.fixtures import make_7scenes
+    make_7scenes(tmp_path / "7scenes" / "kitchen2", train=((1, 1),), test=((2, 1),))
+    with pytest.raises(DataError) as exc:
+        scenes.locate_scene("fyre", tmp_path)
+    first = str(exc.value).splitlines()[0]
+    assert "did you mean 'fire'?" in first
+    assert "https://www.microsoft.com/en-us/research/project/rgb-d-dataset-7-scenes/" in first
+    assert "http://mi.eng.cam.ac.uk/projects/relocalisation/" in first
+    with pytest.raises(DataError, match="did you mean 'kitchen2'"):
+        scenes.locate_scene("kitchen", tmp_path)                   # folders present count too
+    with pytest.raises(DataError) as exc:
+        scenes.locate_scene("fire", tmp_path)
+    assert "did you mean" not in str(exc.value) and "Cambridge" not in str(exc.value).split("\n")[0]

@@ -71,7 +71,7 @@ def test_empty_or_missing_runs_prints_paper_and_no_data(tmp_path, capsys, make):
     assert rows[0][0] == "Scene"
     body = rows[1:]
     assert [r[0] for r in body] == [s for s in SCENES for _ in range(2)]
-    assert all(r[5] == "no data" and r[8] == "no data" for r in body)
+    assert all(r[3] == "—" and r[6] == "no data" and r[9] == "no data" for r in body)
     assert "0.32 m, 8.12°" in out and "0.5623 m, 5.8011°" in out
     assert (runs / "table1.md").read_text() == out
 
@@ -87,7 +87,7 @@ def test_runs_beside_the_paper_with_differences(tmp_path, capsys):
     (runs / "fire" / "posenet_euler" / "summary.json").write_text("{not json")
     assert main(["table1", "--runs", str(runs), "--no-write"]) == 0
     cap = capsys.readouterr()
-    rows = {(r[0], r[1], r[2]): r for r in _rows(cap.out)[1:]}
+    rows = {(r[0], r[1], r[2]): r[:3] + r[4:] for r in _rows(cap.out)[1:]}   # r[3]: trained
     eul = rows[("Chess", "Euler", "posenet_euler")]
     assert eul[3] == "2000 / 2000"
     assert eul[4:7] == ["0.5623 m, 5.8011°", "0.5000 m, 6.0000°", "-0.0623 m, +0.1989°"]
@@ -96,7 +96,7 @@ def test_runs_beside_the_paper_with_differences(tmp_path, capsys):
     assert quat[6] == "-0.0200 m, -2.1200°"
     base = rows[("Chess", "mean-pose baseline", "mean_pose_baseline")]
     assert base[4] == "—" and base[5] == "1.5000 m, 6.0000°" and base[6] == "—"
-    syn = rows[("synthetic", "Euler", "posenet_euler_small")]
+    syn = rows[("synthetic", "Euler loss, small net (not the paper's)", "posenet_euler_small")]
     assert syn[3] == "— / 200" and syn[4] == "—" and syn[5] == "0.5000 m, 6.0000°"
     assert syn[6] == "—"
     assert list(rows)[-1][0] == "synthetic"        # extra scenes after the paper's
@@ -105,3 +105,33 @@ def test_runs_beside_the_paper_with_differences(tmp_path, capsys):
     assert ("Fire", "PoseNet (quaternion)", "—") in rows
     assert "summary.json" in cap.err
     assert not (runs / "table1.md").exists()
+
+
+def test_rows_name_model_iterations_and_data_and_only_the_papers_nets_get_a_delta(tmp_path,
+                                                                                  capsys):
+    """A small net or synthetic data on a paper scene is never placed as 'our method' beside the
+    paper's numbers; every row says what was trained, how long, on what."""
+    runs = tmp_path / "runs"
+    run = {"model": "posenet_euler", "iterations": 30000, "data": "real"}
+    _summary(runs / "fire" / "posenet_euler", run=run)
+    _summary(runs / "fire" / "posenet_euler_small", run={**run, "model": "posenet_euler_small",
+                                                         "iterations": 2400})
+    _summary(runs / "fire" / "posenet_quaternion", run={**run, "model": "posenet_quaternion",
+                                                        "data": "synthetic"})
+    (runs / "fire" / "posenet_quaternion_small").mkdir(parents=True)    # summary without 'run'
+    _summary(runs / "fire" / "posenet_quaternion_small")
+    (runs / "fire" / "posenet_quaternion_small" / "run.json").write_text(json.dumps(
+        {"model": "posenet_quaternion_small", "max_iter": 7, "data": "real"}))
+    assert main(["table1", "--runs", str(runs), "--no-write"]) == 0
+    out = capsys.readouterr().out
+    rows = {(r[1], r[2]): r for r in _rows(out)[1:] if r[0] == "Fire"}
+    assert rows[("Euler", "posenet_euler")][3] == "30000 it., real"
+    assert rows[("Euler", "posenet_euler")][7].startswith(("+", "-"))          # Δ median
+    small = rows[("Euler loss, small net (not the paper's)", "posenet_euler_small")]
+    assert small[3] == "2400 it., real" and small[5] == "—" and small[7] == "—"
+    syn = rows[("PoseNet (quaternion) (synthetic data, not the paper's)", "posenet_quaternion")]
+    assert syn[3] == "30000 it., synthetic" and syn[5] == "—" and syn[7] == "—"
+    assert rows[("PoseNet (quaternion)", "—")][6] == "no data"       # no comparable run
+    q = rows[("quaternion loss, small net (not the paper's)", "posenet_quaternion_small")]
+    assert q[3] == "7 it., real"
+    assert "Only the paper's nets trained on real data" in out

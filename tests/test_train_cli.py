@@ -106,6 +106,10 @@ def test_train_prints_caffe_shaped_train_and_test_lines(tmp_path, logbuf, monkey
     assert progress and re.match(r"Progress: iteration 2/4 \(50\.0%\), loss [\d.e+-]+, "
                                  r"lr 0\.05, [\d.e+-]+ iter/s, about \d\d:\d\d:\d\d left$",
                                  progress[0]), progress
+    # A long TEST phase says how far it is (here every batch: --progress_seconds 1e-9).
+    testing = [l for l in msgs if l.startswith("Testing net (#0): batch ")]
+    assert testing and re.match(r"Testing net \(#0\): batch 1/2, [\d.e+-]+ batches/s, about "
+                                r"\d\d:\d\d:\d\d left$", testing[0]), testing
 
 
 def test_test_command_prints_batches_and_means(tmp_path, logbuf, monkeypatch):

@@ -29,10 +29,10 @@ CAMBRIDGE_LAYOUT = """\
   <scene>/dataset_train.txt    3 header lines, then 'seqN/frameNNNNN.png X Y Z W P Q R'
   <scene>/dataset_test.txt
   <scene>/seqN/frameNNNNN.png"""
-SEVEN_SCENES_SOURCE = ("the Microsoft Research 7-Scenes dataset page (RGB-D Dataset 7-Scenes, "
-                       "Microsoft Research); unzip each scene and its seq-NN.zip files")
-CAMBRIDGE_SOURCE = ("the University of Cambridge, Cambridge Landmarks (PoseNet) dataset page "
-                    "(Machine Intelligence Lab, relocalisation datasets)")
+SEVEN_SCENES_SOURCE = ("https://www.microsoft.com/en-us/research/project/rgb-d-dataset-7-scenes/ "
+                       "(Microsoft Research; unzip each scene and its seq-NN.zip files)")
+CAMBRIDGE_SOURCE = ("http://mi.eng.cam.ac.uk/projects/relocalisation/ (University of Cambridge; "
+                    "King's College: https://www.repository.cam.ac.uk/handle/1810/251342)")
 
 SPLITS = ("train", "test")
 _SEQ_RE = re.compile(r"^sequence\s*(\d+)$", re.IGNORECASE)
@@ -80,21 +80,33 @@ def detect_kind(folder: Path) -> str | None:
     return None
 
 
-def _missing_message(name: str, looked: list[Path]) -> str:
-    where = "\n".join(f"  {p}" for p in looked)
-    parts = [f"scene '{name}' not found; looked in:\n{where}"]
+def _missing_message(name: str, looked: list[Path], root: Path | None = None) -> str:
+    import difflib
+    known = set(SEVEN_SCENES + CAMBRIDGE)
+    for sub in ("7scenes", "cambridge"):
+        if root is not None and (root / sub).is_dir():
+            known |= {p.name for p in (root / sub).iterdir() if p.is_dir()}
+    # A dataset's own scene name is simply not downloaded yet: no other name is suggested.
+    close = [] if name in SEVEN_SCENES + CAMBRIDGE else difflib.get_close_matches(
+        name, sorted(known - {name}), n=1, cutoff=0.7)
+    hint = f" (did you mean '{close[0]}'?)" if close else ""
+    where = ", ".join(str(p) for p in looked)
     seven = name in SEVEN_SCENES or name not in CAMBRIDGE
     cam = name in CAMBRIDGE or name not in SEVEN_SCENES
+    sources = []
     if seven:
-        parts.append(f"7-Scenes layout expected under <data>/7scenes/:\n{SEVEN_SCENES_LAYOUT}")
-        if name == "synthetic":
-            parts.append("the synthetic scene is rendered by `posenet-euler synth`")
-        else:
-            parts.append(f"7-Scenes is published on {SEVEN_SCENES_SOURCE}")
+        sources.append("the synthetic scene is rendered by `posenet-euler synth`" if name == "synthetic"
+                       else f"7-Scenes is published at {SEVEN_SCENES_SOURCE}")
     if cam:
-        parts.append(f"Cambridge layout expected under <data>/cambridge/:\n{CAMBRIDGE_LAYOUT}")
-        parts.append(f"Cambridge Landmarks is published on {CAMBRIDGE_SOURCE}")
-    parts.append("(set the data folder with --data or the environment variable POSENET_EULER_DATA)")
+        sources.append(f"Cambridge Landmarks is published at {CAMBRIDGE_SOURCE}")
+    # The first line is the error (where it looked, a close name, where to get the data); the
+    # layouts follow for reference.
+    parts = [f"scene '{name}' not found (looked in {where}){hint}; " + "; ".join(sources)
+             + " (the data folder: --data or POSENET_EULER_DATA)"]
+    if seven:
+        parts.append(f"  7-Scenes layout expected under <data>/7scenes/:\n{SEVEN_SCENES_LAYOUT}")
+    if cam:
+        parts.append(f"  Cambridge layout expected under <data>/cambridge/:\n{CAMBRIDGE_LAYOUT}")
     return "\n".join(parts)
 
 
@@ -124,7 +136,7 @@ def locate_scene(name_or_path: str | os.PathLike, data: str | os.PathLike | None
                     f"{cand}: scene folder without its split files. Expected:\n"
                     + (SEVEN_SCENES_LAYOUT if kind == "7scenes" else CAMBRIDGE_LAYOUT))
             return text, found, cand
-    raise DataError(_missing_message(p.name or text, looked))
+    raise DataError(_missing_message(p.name or text, looked, root))
 
 
 def load_scene(name_or_path: str | os.PathLike, data: str | os.PathLike | None = None,

@@ -1,11 +1,13 @@
 """The paper's Table 1 beside our results, as a Markdown table.
 
 The paper's numbers come from ``caffe_models/paper_table1.csv`` (kept as printed, text not floats);
-ours from ``runs/<scene>/<model>/summary.json`` written by ``posenet-euler eval``. Model folders
-``posenet_quaternion*`` are compared with the paper's PoseNet column, ``posenet_euler*`` with its
-Euler column ("Our method"); ``mean_pose_baseline`` and any other folder with a summary get rows
-of their own without paper numbers. Scenes in runs/ that the paper does not have (e.g. synthetic)
-come after the paper's eight.
+ours from ``runs/<scene>/<model>/summary.json`` written by ``posenet-euler eval`` / ``run``. Each
+row names the model, its iterations and its data (real or synthetic: the summary's ``run`` entry,
+else the folder's run.json). Only the paper's own nets trained on real data are compared with the
+paper: ``posenet_quaternion`` with its PoseNet column, ``posenet_euler`` with its Euler column
+("Our method"), with the differences; the small nets, any net trained on synthetic data,
+``mean_pose_baseline`` and any other folder get rows of their own without paper numbers or Δ.
+Scenes in runs/ that the paper does not have (e.g. synthetic) come after the paper's eight.
 """
 from __future__ import annotations
 
@@ -19,6 +21,9 @@ from .. import log
 PAPER_CSV = Path(__file__).resolve().parents[2] / "caffe_models" / "paper_table1.csv"
 METHODS = (("posenet_quaternion", "posenet", "PoseNet (quaternion)"),
            ("posenet_euler", "euler", "Euler"))
+# Rows that are not the paper's experiment: their own label, never a paper number or a Δ.
+OTHER_LABELS = {"posenet_euler_small": "Euler loss, small net (not the paper's)",
+                "posenet_quaternion_small": "quaternion loss, small net (not the paper's)"}
 BASELINE = "mean_pose_baseline"
 NO_DATA = "no data"
 DASH = "—"
@@ -51,6 +56,14 @@ class Run:
     name: str                       # model folder name
     summary: dict | None = None
     problem: str | None = None      # why the summary is unusable
+    model: str | None = None        # the caffe_models/ model it trained
+    iterations: int | None = None
+    data: str | None = None         # "real" or "synthetic"
+
+    @property
+    def trained(self) -> str:
+        its = f"{self.iterations} it." if self.iterations else None
+        return ", ".join(x for x in (its, self.data) if x) or DASH
 
 
 @dataclass
@@ -79,10 +92,34 @@ def load_paper(path=None) -> Paper:
 
 
 def method_of(model_dir: str) -> str | None:
+    """The paper column a model folder (``<model>[-<tag>]``) is compared with: only the paper's
+    own two nets; None for the small nets and anything else."""
+    model = model_dir.split("-", 1)[0]
     for prefix, method, _ in METHODS:
-        if model_dir.startswith(prefix):
+        if model == prefix:
             return method
     return None
+
+
+def _describe(run: Run, folder: Path) -> None:
+    """Model, iterations and data of a run: its summary's 'run' entry, else its run.json."""
+    info = dict((run.summary or {}).get("run") or {})
+    if not info:
+        try:
+            meta = json.loads((folder / "run.json").read_text())
+            info = {"model": meta.get("model"), "iterations": meta.get("max_iter"),
+                    "data": meta.get("data")}
+        except (OSError, ValueError):
+            pass
+    run.model = info.get("model") or run.name.split("-", 1)[0]
+    run.iterations = info.get("iterations")
+    run.data = info.get("data")
+
+
+def comparable(run: Run) -> str | None:
+    """The paper method a run is compared with, or None: the paper's nets on real data only."""
+    method = method_of(run.model or run.name)
+    return method if method and run.data != "synthetic" else None
 
 
 def _read_summary(path: Path) -> Run:
@@ -100,6 +137,7 @@ def _read_summary(path: Path) -> Run:
         run.problem = f"unreadable summary.json ({exc.__class__.__name__})"
     if run.problem:
         log.warning(f"{path}: {run.problem}")
+    _describe(run, path.parent)
     return run
 
 
@@ -139,7 +177,8 @@ def _row(scene: str, label: str, paper: PaperRow | None, method: str | None, run
          ) -> list[str]:
     frames_p = paper.test_frames if paper else DASH
     frames_o = str(run.summary["frames"]) if run and run.summary else NO_DATA
-    cells = [scene, label, run.name if run else DASH, f"{frames_p} / {frames_o}"]
+    cells = [scene, label, run.name if run else DASH, run.trained if run else DASH,
+             f"{frames_p} / {frames_o}"]
     for stat in _STATS:
         cells += [paper.cell(method, stat) if (paper and method) else DASH, _ours(run, stat),
                   _delta(run, paper, method, stat)]
@@ -149,17 +188,24 @@ def _row(scene: str, label: str, paper: PaperRow | None, method: str | None, run
 def _scene_rows(scene: str, paper: PaperRow | None, runs: list[Run]) -> list[list[str]]:
     rows = []
     for prefix, method, label in METHODS:
-        mine = [r for r in runs if method_of(r.name) == method]
+        mine = [r for r in runs if comparable(r) == method]
         for run in mine or ([None] if paper else []):
             rows.append(_row(scene, label, paper, method, run))
     for run in runs:
-        if method_of(run.name) is None:
-            label = "mean-pose baseline" if run.name == BASELINE else run.name
+        if comparable(run) is None:
+            if run.name == BASELINE:
+                label = "mean-pose baseline"
+            elif method_of(run.model or run.name):
+                label = dict((m, l) for _, m, l in METHODS)[method_of(run.model or run.name)] \
+                    + f" ({run.data or 'unknown'} data, not the paper's)"
+            else:
+                label = OTHER_LABELS.get(run.model or "", run.name)
             rows.append(_row(scene, label, None, None, run))
     return rows
 
 
-HEADER = ["Scene", "Method", "Run", "Test frames (paper / ours)", "Median, paper", "Median, ours",
+HEADER = ["Scene", "Method", "Run", "Trained (iterations, data)", "Test frames (paper / ours)",
+          "Median, paper", "Median, ours",
           "Δ median (ours − paper)", "Mean, paper", "Mean, ours", "Δ mean (ours − paper)"]
 
 
@@ -180,6 +226,8 @@ def build_table(runs, paper: Paper | None = None) -> str:
     out.append("| " + " | ".join(HEADER) + " |")
     out.append("|" + "|".join("---" for _ in HEADER) + "|")
     out += ["| " + " | ".join(r) + " |" for r in rows]
+    out += ["", "Only the paper's nets trained on real data stand beside the paper's numbers; the "
+                "small nets and synthetic data are rows of their own, without paper numbers or Δ."]
     if paper.source or paper.notes:
         out.append("")
     if paper.source:
@@ -189,4 +237,4 @@ def build_table(runs, paper: Paper | None = None) -> str:
 
 
 __all__ = ["PAPER_CSV", "Paper", "PaperRow", "Run", "load_paper", "scan_runs", "build_table",
-           "method_of"]
+           "method_of", "comparable"]

@@ -112,6 +112,7 @@ class Solver(SnapshotMixin, RanksMixin):
         self.requested_early_exit = False
         self.last_snapshot: str | None = None
         self.callbacks: list = []      # called as f(solver) after every iteration
+        self.progress_seconds = 60.0   # a long TEST phase logs its progress this often (0: never)
         self._action_function = None
         self._iterations_last = 0
         self._forwards = [0] * (1 + len(self.test_nets))   # per net, for exact resume
@@ -312,7 +313,8 @@ class Solver(SnapshotMixin, RanksMixin):
         _nets.share_trained_layers(net, self.net)
         n_iter = self.param.test_iter[test_net_id]
         scores, loss = None, np.float32(0.0)
-        for _ in range(n_iter):
+        t0 = last = time.perf_counter()
+        for i in range(n_iter):
             request = self.requested_action()
             while request is not SolverAction.NONE:
                 if request is SolverAction.SNAPSHOT:
@@ -337,6 +339,12 @@ class Solver(SnapshotMixin, RanksMixin):
             else:
                 for s, f in zip(scores, flat):
                     s += f
+            now = time.perf_counter()
+            if self.progress_seconds > 0 and now - last >= self.progress_seconds and i + 1 < n_iter:
+                last, rate = now, (i + 1) / (now - t0)
+                # No "name = value": Caffe's parse_log.py would read it as a test output.
+                log.info(f"Testing net (#{test_net_id}): batch {i + 1}/{n_iter}, {rate:.3g} "
+                         f"batches/s, about {time.strftime('%H:%M:%S', time.gmtime((n_iter - i - 1) / rate))} left")
         if self.requested_early_exit:
             log.info("Test interrupted.")
             return []
