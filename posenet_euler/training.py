@@ -255,3 +255,54 @@ def stopped_message(result: TrainResult, resume: str | None) -> str:
         snap = "no snapshot written (snapshot_after_train is off and no snapshot was due)"
     return (f"Stopped at iteration {result.iterations} of {result.max_iter}; {snap}"
             + (f"; resume with: {resume}" if resume and result.snapshot else ""))
+
+
+def test(model, weights, iterations: int = 50, gpu=None, level: int = 0, stages=()) -> dict:
+    """Caffe's ``test`` (caffe.cpp): the TEST net of ``model`` with ``weights`` (',' separated)
+    over ``iterations`` batches. Logs ``Batch i, <output> = <value>`` for every output element of
+    every batch, then ``Loss: X`` and each output's mean (``loss = 0.41 (* 1 = 0.41 loss)``);
+    returns {output name: mean values}."""
+    import numpy as np
+    import torch
+
+    from .devices import parse_gpus, select_device
+    from .net import Net
+
+    if iterations < 1:
+        raise UsageError(f"--iterations must be at least 1, got {iterations}")
+    gpus = parse_gpus(gpu)
+    while len(gpus) > 1:
+        log.info(f"Not using GPU #{gpus[-1]} for single-GPU function")
+        gpus.pop()
+    device = select_device(str(gpus[0]) if gpus else None)
+    net = Net(model, phase="TEST", stages=[s for s in stages if s], level=level).to(device)
+    for w in str(weights).split(","):
+        net.copy_from(w)
+    log.info(f"Running for {iterations} iterations.")
+    loss_weights = {}
+    scores, loss = None, np.float32(0.0)
+    for i in range(iterations):
+        with torch.no_grad():
+            outs = net.forward()
+        if net.loss is not None:
+            loss += np.float32(float(net.loss))
+        flat = [np.asarray(t.detach().cpu(), np.float32).ravel() for t in outs.values()]
+        for name, values in zip(outs, flat):
+            for v in values:
+                log.info(f"Batch {i}, {name} = {log.fmt(v)}")
+        if scores is None:
+            scores = [f.copy() for f in flat]
+            loss_weights = {n: w for n, (_, w) in net.loss_outputs().items()}
+        else:
+            for s, f in zip(scores, flat):
+                s += f
+    loss /= np.float32(iterations)
+    log.info(f"Loss: {log.fmt(loss)}")
+    means = {}
+    for name, s in zip(net.outputs, scores or []):
+        w = loss_weights.get(name, 0.0)
+        means[name] = s / np.float32(iterations)
+        for v in means[name]:
+            extra = f" (* {log.fmt(w)} = {log.fmt(np.float32(w) * v)} loss)" if w else ""
+            log.info(f"{name} = {log.fmt(v)}{extra}")
+    return means

@@ -4,7 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..pose.conventions import ROTATIONS, SEQUENCES
-from ..errors import ConfigError
+from ..errors import UsageError
 
 
 def register(sub):
@@ -48,25 +48,23 @@ def register(sub):
 
 
 def run(args) -> int:
-    from ..paper import evaluate
     from ..devices import select_device
+    from ..paper.evaluate import evaluate_to, summary_lines
 
     if args.mean and args.no_mean:
-        raise ConfigError("give --mean or --no-mean, not both")
+        raise UsageError("give --mean or --no-mean, not both")
     if args.scene:
         from ..data.scenes import data_root
         lmdb = data_root(args.data) / "lmdb" / args.scene / "test_lmdb"
     else:
         lmdb = Path(args.lmdb)
-    device = select_device(args.gpu)
-    res = evaluate.evaluate(args.model, args.weights, lmdb, label=args.label, mean=args.mean,
-                            no_mean=args.no_mean, batch=args.batch, device=device,
-                            xyz_blob=args.xyz_blob, rot_blob=args.rot_blob,
-                            euler_seq=args.euler_seq, rotation=args.rotation)
-    out = Path(args.out) if args.out else Path(args.weights.split(",")[0]).resolve().parent
-    evaluate.write_results(res, out, plots=not args.no_plots)
-    for line in evaluate.summary_lines(res.summary):
+    s = evaluate_to(args.out, args.model, args.weights, lmdb, plots=not args.no_plots,
+                    label=args.label, mean=args.mean, no_mean=args.no_mean, batch=args.batch,
+                    device=select_device(args.gpu), xyz_blob=args.xyz_blob,
+                    rot_blob=args.rot_blob, euler_seq=args.euler_seq, rotation=args.rotation)
+    for line in summary_lines(s):
         print(line)
-    print(f"{res.summary['frames']} frames; wrote {out / 'per_frame.csv'}, "
-          f"{out / 'summary.json'}" + ("" if args.no_plots else " and plots"))
+    out = Path(s["out"])
+    print(f"{s['frames']} frames; wrote {out / 'per_frame.csv'}, {out / 'summary.json'}"
+          + ("" if args.no_plots else " and plots"))
     return 0

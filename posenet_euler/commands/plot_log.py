@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..errors import ConfigError
+from ..errors import ConfigError, UsageError
 
 
 def register(sub):
@@ -24,7 +24,7 @@ def run(args) -> int:
     from .. import plots
 
     if args.title and len(args.title) != len(args.logs):
-        raise ConfigError(f"{len(args.title)} --title for {len(args.logs)} logs")
+        raise UsageError(f"{len(args.title)} --title for {len(args.logs)} logs")
     logs = []
     for i, path in enumerate(args.logs):
         if not Path(path).is_file():

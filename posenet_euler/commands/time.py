@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import fastpath, log
-from ..errors import ConfigError
+from ..errors import UsageError
 from ..net import Net
 from ..devices import select_device
 
@@ -24,12 +24,12 @@ def register(sub):
 
 def run(args) -> int:
     if args.iterations < 1:
-        raise ConfigError("--iterations must be at least 1")
+        raise UsageError("--iterations must be at least 1")
     from ..profile import benchmark
 
     fast = fastpath.FastPath.from_args(args)
     if fast.compile:
-        raise ConfigError("time: --compile fuses the layers, so there are no per-layer times to "
+        raise UsageError("time: --compile fuses the layers, so there are no per-layer times to "
                           "report; time a compiled net with bench/bench_train.py")
     device = select_device(args.gpu)
     net = Net(args.model, weights=args.weights, phase=args.phase).to(device)

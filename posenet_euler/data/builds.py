@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .. import log
-from ..errors import ConfigError
+from ..errors import ConfigError, UsageError
 from ..pose.conventions import for_dataset
 from .labels import canonical_layout
 from .manifest import FILENAME, Manifest, lmdb_dir, resize_text
@@ -47,7 +47,7 @@ def ensure_builds(scene, data_root, layouts, opts, *, out=None, rebuild: bool = 
 
     layouts = [canonical_layout(x) for x in layouts]
     if out is not None and len(layouts) != 1:
-        raise ConfigError(f"--out names one folder, but {len(layouts)} label layouts were asked "
+        raise UsageError(f"--out names one folder, but {len(layouts)} label layouts were asked "
                           f"for ({', '.join(layouts)}); leave --out out to get one folder each")
     opts = opts.check()
     conv = opts.convention(scene.kind)

@@ -192,3 +192,13 @@ def evaluate(model, weights, lmdb, *, label: str | None = None, mean=None, no_me
                       pred_pos=pos, true_quat=true_q, pred_quat=pred_q, position_errors=pos_err,
                       orientation_errors=ori_err, summary=summary, convention=conv,
                       dataset=dataset)
+
+
+def evaluate_to(out, model, weights, lmdb, *, plots: bool = True, **kw) -> dict:
+    """``posenet-euler eval``: :func:`evaluate`, then its files into ``out`` (default: the first
+    weights file's folder); returns the summary."""
+    res = evaluate(model, weights, lmdb, **kw)
+    out = Path(out) if out else Path(str(weights).split(",")[0]).resolve().parent
+    summary = write_results(res, out, plots=plots)
+    summary["out"] = str(out)
+    return summary
