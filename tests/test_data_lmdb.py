@@ -324,7 +324,7 @@ def test_converter_scripts(tmp_path, seven):
     assert (tmp_path / "m.binaryproto").read_bytes() == (out / "mean.binaryproto").read_bytes()
     r = subprocess.run([sys.executable, str(REPO / "converters" / "scene_to_lmdb.py"), "nosuch",
                         "--data", str(tmp_path / "nodata")], capture_output=True, text=True)
-    assert r.returncode == 2 and "Microsoft Research 7-Scenes dataset page" in r.stderr
+    assert r.returncode == 2 and "7-Scenes is published at https://www.microsoft.com/en-us/research/project/rgb-d-dataset-7-scenes/" in r.stderr
 
 
 # -- Caffe's own LMDBs and means ------------------------------------------------------------------

@@ -18,13 +18,9 @@ quaternion LMDBs that way.
 from __future__ import annotations
 
 import collections
-import ctypes
 import datetime as _dt
-import multiprocessing as mp
 import os
 import shutil
-import signal
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +37,7 @@ from ..pose.report import format_report, plot_histograms, pose_report
 from . import labels as _labels
 from ..files import atomic_write, clean_stale_folders, replace_folder, temp_folder
 from .manifest import DEFAULT_RESIZE, Manifest, parse_resize, read_frames_txt, resize_text
+from .lmdb_pool import close_pool, make_pool
 from .progress import Progress
 from .scenes import Frame, Scene, scene_rotations
 
@@ -104,30 +101,6 @@ class BuildOptions:
 
 # -- worker side --------------------------------------------------------------------------------
 
-def _die_with_parent() -> None:
-    """Pool workers must not outlive a build killed with SIGKILL. Their parent is the forkserver
-    (which exits when the build dies) or, with spawn, the build itself."""
-    parent = os.getppid()
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGKILL)          # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-    def watch():
-        while True:
-            if os.getppid() != parent:
-                os._exit(1)
-            time.sleep(0.5)
-
-    threading.Thread(target=watch, daemon=True).start()
-
-
-def _worker_init() -> None:
-    cv2.setNumThreads(1)
-    _die_with_parent()
-
-
 def _process_chunk(task):
     """Decode, resize, serialize. Returns (per label layout a Datum bytes list, uint32 pixel sum or
     None, shapes, CPU seconds spent)."""
@@ -167,29 +140,7 @@ def _process_chunk(task):
     return out, total, shapes, time.process_time() - t0
 
 
-# -- main side ----------------------------------------------------------------------------------
-
-def make_pool(workers: int):
-    """A process pool for decode/resize, or None for ``workers <= 1`` (work in this process).
-
-    forkserver: children are forked from a clean single-threaded server, never from a process that
-    may hold OpenCV / torch thread pools; the server preloads this module once.
-    """
-    if workers <= 1:
-        return None
-    if "forkserver" in mp.get_all_start_methods():
-        ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload([__name__])
-    else:
-        ctx = mp.get_context("spawn")
-    return ctx.Pool(workers, initializer=_worker_init)
-
-
-def close_pool(pool) -> None:
-    if pool is not None:
-        pool.terminate()
-        pool.join()
-
+# -- main side (the pool: lmdb_pool.py) ------------------------------------------------------------
 
 def _results(tasks, pool, workers: int):
     """Chunk results in task order; at most ~2 chunks per worker in flight."""

@@ -1,0 +1,64 @@
+"""The LMDB build's decode pool: worker processes that never outlive the build.
+
+:func:`make_pool` starts them from a forkserver (a clean single-threaded process, never one that
+holds OpenCV / torch thread pools) that preloads :mod:`posenet_euler.data.lmdb_writer`, whose
+``_process_chunk`` they run; each worker uses one OpenCV thread and dies with its parent.
+"""
+from __future__ import annotations
+
+import ctypes
+import multiprocessing as mp
+import os
+import signal
+import threading
+import time
+
+import cv2
+
+WRITER = "posenet_euler.data.lmdb_writer"
+
+
+def _die_with_parent() -> None:
+    """Pool workers must not outlive a build killed with SIGKILL. Their parent is the forkserver
+    (which exits when the build dies) or, with spawn, the build itself."""
+    parent = os.getppid()
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)          # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+    def watch():
+        while True:
+            if os.getppid() != parent:
+                os._exit(1)
+            time.sleep(0.5)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _worker_init() -> None:
+    cv2.setNumThreads(1)
+    _die_with_parent()
+
+
+def make_pool(workers: int):
+    """A process pool for decode/resize, or None for ``workers <= 1`` (work in this process).
+
+    forkserver: children are forked from a clean single-threaded server, never from a process that
+    may hold OpenCV / torch thread pools; the server preloads the writer once.
+    """
+    if workers <= 1:
+        return None
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload([WRITER])
+    else:
+        ctx = mp.get_context("spawn")
+    return ctx.Pool(workers, initializer=_worker_init)
+
+
+def close_pool(pool) -> None:
+    if pool is not None:
+        pool.terminate()
+        pool.join()
