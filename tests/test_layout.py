@@ -80,3 +80,9 @@ def test_no_file_over_450_lines():
     long = {str(p.relative_to(PKG.parent)): n for p in files
             if (n := len(p.read_text().splitlines())) > 450}
     assert not long, f"files over the 450-line limit (docs/DEVELOPING.md): {long}"
+
+
+def test_the_package_never_imports_the_converters():
+    bad = [str(p.relative_to(PKG)) for p in _modules()
+           if re.search(r"^\s*(from|import)\s+converters\b", p.read_text(), re.M)]
+    assert not bad, f"package modules importing converters/: {bad}"

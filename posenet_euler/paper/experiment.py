@@ -92,12 +92,12 @@ def ensure_lmdb(scene: str, spec: ModelSpec, data_root="data", workers: int | No
     existing build needs no scene folder."""
     from ..data.builds import check_build, ensure_builds
     from ..data.lmdb_writer import BuildOptions
-    from ..data.manifest import Manifest
+    from ..data.manifest import FILENAME, Manifest
     from ..data.scenes import load_scene
     from ..pose.conventions import for_dataset
 
     out = lmdb_dir(data_root, scene_name(scene), spec, euler_seq)
-    if (out / "manifest.json").is_file():
+    if (out / FILENAME).is_file():
         check_build(out, spec.layout, spec.resize,
                     for_dataset(Manifest.read(out).dataset, seq=euler_seq), f"model '{spec.name}'")
         return out
