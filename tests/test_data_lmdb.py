@@ -396,3 +396,15 @@ def test_view_datum_errors_name_where(buf):
     from posenet_euler.data.lmdb_reader import view_datum
     with pytest.raises(DataError, match=r"^db key 0000000009: value is not a Caffe Datum"):
         view_datum(buf, "db key 0000000009")
+
+
+def test_a_build_from_a_stdin_program_decodes_in_process(tmp_path, seven):
+    """`python - <<EOF` with workers > 1: the pool's workers could not import the program and
+    would be restarted forever; the build decodes in its own process instead."""
+    script = (f"from posenet_euler.data import lmdb_writer, scenes\n"
+              f"lmdb_writer.build_scene(scenes.load_scene({str(seven)!r}), {str(tmp_path / 'o')!r},"
+              f" lmdb_writer.BuildOptions(resize=(8, 6), workers=2, chunk=1, progress=False))\n")
+    r = subprocess.run([sys.executable, "-"], input=script, cwd=tmp_path, text=True,
+                       capture_output=True, timeout=120)
+    assert r.returncode == 0 and "decoding in this process" in r.stderr, r.stderr[-1500:]
+    assert (tmp_path / "o" / "manifest.json").is_file()

@@ -10,6 +10,7 @@ import ctypes
 import multiprocessing as mp
 import os
 import signal
+import sys
 import threading
 import time
 
@@ -49,6 +50,14 @@ def make_pool(workers: int):
     may hold OpenCV / torch thread pools; the server preloads the writer once.
     """
     if workers <= 1:
+        return None
+    main = getattr(sys.modules.get("__main__"), "__file__", None)
+    if main is not None and not os.path.isfile(main):
+        # A program read from stdin (`python - <<EOF`): every worker would fail to re-import it
+        # and the pool would restart them forever (seen: 100k lines of tracebacks, no progress).
+        from .. import log
+        log.warning(f"LMDB build: the main program ({main}) is no file the decode workers can "
+                    f"import; decoding in this process")
         return None
     if "forkserver" in mp.get_all_start_methods():
         ctx = mp.get_context("forkserver")
