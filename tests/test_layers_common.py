@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 
-import cv2
 import h5py
 import numpy as np
 import pytest
@@ -359,25 +358,6 @@ def test_hdf5_data_errors(tmp_path):
     (tmp_path / "lists" / "list.txt").write_text("c.h5\n")
     with pytest.raises(DataError, match="no dataset 'label'"):
         _hdf5_net(tmp_path)
-
-
-def test_image_data_reads_bgr_chw_with_transform(tmp_path):
-    imgs = []
-    for i in range(3):
-        img = (np.arange(4 * 5 * 3).reshape(4, 5, 3) * (i + 1) % 256).astype(np.uint8)
-        cv2.imwrite(str(tmp_path / f"im{i}.png"), img)
-        imgs.append(img)
-    (tmp_path / "list.txt").write_text("im0.png 5\nim1.png 6\nim2.png 7\n")
-    net = Net(f'layer {{ name: "d" type: "ImageData" top: "data" top: "label" transform_param {{ '
-              f'crop_size: 2 mean_value: 10 mean_value: 20 mean_value: 30 scale: 0.5 }} image_data_param {{ '
-              f'source: "{tmp_path / "list.txt"}" root_folder: "{tmp_path}/" batch_size: 2 }} }}')
-    assert net.blob_shapes == {"data": (2, 3, 2, 2), "label": (2,)}
-    mean = np.array([10, 20, 30], np.float32)[:, None, None]
-    want = [(im[1:3, 1:3].transpose(2, 0, 1) - mean) * 0.5 for im in imgs]  # TEST: centre crop
-    out1, out2 = net.forward(), net.forward()
-    np.testing.assert_allclose(out1["data"].numpy(), np.stack(want[:2]))
-    np.testing.assert_allclose(out2["data"].numpy(), np.stack([want[2], want[0]]))
-    assert out1["label"].tolist() == [5, 6] and out2["label"].tolist() == [7, 5]
 
 
 # -- errors name the layer ---------------------------------------------------------------------

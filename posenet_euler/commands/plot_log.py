@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..errors import ConfigError
+from ..errors import ConfigError, UsageError
 from ..inputs import check_input
 
 
@@ -25,7 +25,7 @@ def run(args) -> int:
     from .. import plots
 
     if args.title and len(args.title) != len(args.logs):
-        raise ConfigError(f"{len(args.title)} --title for {len(args.logs)} logs")
+        raise UsageError(f"{len(args.title)} --title for {len(args.logs)} logs")
     logs = []
     for i, path in enumerate(args.logs):
         check_input(path, "log", None, ConfigError)     # missing, a FIFO, a folder: named

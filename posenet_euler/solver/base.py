@@ -31,11 +31,12 @@ import torch
 from google.protobuf import text_format
 
 from .. import log
+from ..caffe import caffe_pb2
 from ..errors import SolverError
 from ..fastpath import FastPath
 from . import nets as _nets
 from .ranks import RanksMixin
-from .state import SnapshotMixin
+from .snapshots import SnapshotMixin
 from .signals import SolverAction
 
 
@@ -46,7 +47,11 @@ class Solver(SnapshotMixin, RanksMixin):
     HISTORY_COPIES = 1   # AdaDelta and Adam keep a second history, after the first, as Caffe
 
     def __init__(self, solver, *, device=None, source=None, dist=None, fastpath=None):
-        param, source = _nets.read_param(solver, source)
+        if isinstance(solver, caffe_pb2.SolverParameter) and not solver.HasField("solver_type"):
+            # Already read (get_solver, training.train): used as given, not parsed or copied again.
+            param, source = solver, (str(source) if source else None)
+        else:
+            param, source = _nets.read_param(solver, source)
         self.param, self.source = param, source
         self.dist = dist
         self.rank, self.world_size = (dist.rank, dist.world_size) if dist else (0, 1)
@@ -78,7 +83,7 @@ class Solver(SnapshotMixin, RanksMixin):
         np.random.seed((seed + self.rank) % 2 ** 32)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         root = Path(source).resolve().parent if source else Path.cwd()
-        shard = {"rank": self.rank, "world_size": self.world_size}
+        shard = {"rank": self.rank, "world_size": self.world_size, "parsed": {}}
         self.net = _nets.train_net(param, source, seed, root, log.info, **shard).to(self.device)
         self.test_nets = [n.to(self.device) for n in _nets.test_nets(param, source, seed, root,
                                                                      log.info, **shard)]
@@ -107,6 +112,7 @@ class Solver(SnapshotMixin, RanksMixin):
         self.requested_early_exit = False
         self.last_snapshot: str | None = None
         self.callbacks: list = []      # called as f(solver) after every iteration
+        self.progress_seconds = 60.0   # a long TEST phase logs its progress this often (0: never)
         self._action_function = None
         self._iterations_last = 0
         self._forwards = [0] * (1 + len(self.test_nets))   # per net, for exact resume
@@ -310,7 +316,8 @@ class Solver(SnapshotMixin, RanksMixin):
         _nets.share_trained_layers(net, self.net)
         n_iter = self.param.test_iter[test_net_id]
         scores, loss = None, np.float32(0.0)
-        for _ in range(n_iter):
+        t0 = last = time.perf_counter()
+        for i in range(n_iter):
             request = self.requested_action()
             while request is not SolverAction.NONE:
                 if request is SolverAction.SNAPSHOT:
@@ -335,6 +342,12 @@ class Solver(SnapshotMixin, RanksMixin):
             else:
                 for s, f in zip(scores, flat):
                     s += f
+            now = time.perf_counter()
+            if self.progress_seconds > 0 and now - last >= self.progress_seconds and i + 1 < n_iter:
+                last, rate = now, (i + 1) / (now - t0)
+                # No "name = value": Caffe's parse_log.py would read it as a test output.
+                log.info(f"Testing net (#{test_net_id}): batch {i + 1}/{n_iter}, {rate:.3g} "
+                         f"batches/s, about {time.strftime('%H:%M:%S', time.gmtime((n_iter - i - 1) / rate))} left")
         if self.requested_early_exit:
             log.info("Test interrupted.")
             return []
