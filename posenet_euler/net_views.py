@@ -48,6 +48,30 @@ class CaffeTensor(torch.Tensor):
 
     __torch_function__ = torch._C._disabled_torch_function_impl   # results are plain Tensors
 
+    # The view is an alias with its own autograd node, so its own .grad would never be filled:
+    # it answers autograd questions for the blob it views (``_blob``, set by BlobView).
+    def _target(self) -> torch.Tensor:
+        return self.__dict__.get("_blob", self)
+
+    @property
+    def grad_fn(self):
+        t = self._target()
+        return torch.Tensor.grad_fn.__get__(t) if t is not self else super().grad_fn
+
+    @property
+    def grad(self):
+        t = self._target()
+        return torch.Tensor.grad.__get__(t) if t is not self else super().grad
+
+    @property
+    def is_leaf(self):
+        t = self._target()
+        return torch.Tensor.is_leaf.__get__(t) if t is not self else super().is_leaf
+
+    def retain_grad(self):
+        t = self._target()
+        return torch.Tensor.retain_grad(t) if t is not self else super().retain_grad()
+
     @property
     def diff(self):
         raise BlobError("Net.blobs holds torch Tensors: .diff would be torch's finite difference, "
@@ -64,7 +88,11 @@ class BlobView(Mapping):
 
     def __getitem__(self, name):
         t = self._blobs[name]
-        return t.as_subclass(CaffeTensor) if type(t) is torch.Tensor else t
+        if type(t) is not torch.Tensor:
+            return t
+        view = t.as_subclass(CaffeTensor)
+        view._blob = t
+        return view
 
     def __iter__(self):
         return iter(self._blobs)

@@ -201,6 +201,18 @@ def test_blob_diff_is_refused_not_torchs_finite_difference():
     assert sorted(net.blobs) == sorted(set(net.blob_names)) and len(net.blobs) == len(set(net.blob_names))
 
 
+def test_blob_view_answers_autograd_for_the_blob_itself():
+    # The view is an alias; without forwarding, retain_grad() on it would never see a gradient.
+    net = Net(TINY, phase="TRAIN")
+    net.forward(data=torch.randn(2, 3), label=torch.randn(2, 2))
+    blob = net.blobs["ip1"]
+    raw = net._blobs["ip1"]
+    assert blob.grad_fn is raw.grad_fn and blob.grad_fn is not None and not blob.is_leaf
+    blob.retain_grad()
+    net.backward()
+    assert blob.grad is not None and torch.equal(blob.grad, raw.grad)
+
+
 def test_one_layer_name_twice_builds_as_in_caffe(tmp_path):
     # BVLC's mnist_autoencoder names two layers "loss"; Caffe builds it, and by name finds the later.
     proto = """
