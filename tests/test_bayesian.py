@@ -69,7 +69,7 @@ def test_mc_samples_writes_mean_and_trace_of_covariance(tmp_path, capsys):
     import json
     from test_evaluate import EULER_LABELS, make_scene
     from posenet_euler.cli import main
-    from posenet_euler.paper import evaluate
+    from posenet_euler.paper import eval_batches, eval_net, eval_results
 
     lmdb_path = make_scene(tmp_path / "scene", EULER_LABELS, "euler")
     model, weights = _mc_net(tmp_path)
@@ -82,7 +82,7 @@ def test_mc_samples_writes_mean_and_trace_of_covariance(tmp_path, capsys):
     assert summary["mc_dropout"]["samples"] == 6 and summary["mc_dropout"]["dropout_sampled_in"] == ["drop"]
     assert (out / "uncertainty.png").stat().st_size > 0
     rows = list(csv.DictReader(open(out / "uncertainty.csv")))
-    frames = evaluate.read_per_frame(out / "per_frame.csv")
+    frames = eval_results.read_per_frame(out / "per_frame.csv")
 
     # the same thing by hand, as test_bayesian_posenet.py computes it: same seed, same batches
     net = Net(str(model), phase="TEST")
@@ -91,8 +91,8 @@ def test_mc_samples_writes_mean_and_trace_of_covariance(tmp_path, capsys):
     from posenet_euler.caffe.io import read_binaryproto
     mean = read_binaryproto(lmdb_path.parent / "mean.binaryproto")
     i = 0
-    for keys, imgs, _ in evaluate.iter_batches(lmdb_path, 2, evaluate.input_shape(net.net_param),
-                                               mean, None, "euler"):
+    for keys, imgs, _ in eval_batches.iter_batches(lmdb_path, 2, eval_net.input_shape(net.net_param),
+                                                   mean, None, "euler"):
         xs = []
         for _ in range(6):
             net.forward(data=torch.from_numpy(imgs))

@@ -150,7 +150,9 @@ import sys, torch
 from posenet_euler import get_solver
 torch.set_num_threads(1)
 s = get_solver("sgd_step.solver.prototxt")
-print("ready", flush=True)
+s.step(1)
+s.snapshot()
+print("ready", flush=True)   # after one complete set: the kill lands among later ones, not before
 for i in range(400):
     s.step(1)
     s.snapshot()

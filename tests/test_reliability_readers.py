@@ -17,7 +17,7 @@ import posenet_euler
 from posenet_euler.caffe.io import (read_binaryproto, read_caffemodel, read_prototxt,
                                     read_solverstate)
 from posenet_euler.errors import ModelFileError, PosenetEulerError
-from posenet_euler.solver.snapshot import read_resume
+from posenet_euler.solver.snapshot_files import read_resume
 
 from reliability_utils import cli_cases, error_line, golden_solver
 

@@ -19,7 +19,7 @@ from posenet_euler import get_solver
 from posenet_euler.caffe.io import read_solverstate
 from posenet_euler.errors import SolverError
 from posenet_euler.files import OutputError
-from posenet_euler.solver import lock, state as state_mod
+from posenet_euler.solver import lock, snapshots as state_mod
 
 from reliability_utils import ENV, cli_cases, error_line, golden_solver
 
@@ -175,7 +175,7 @@ def test_eval_out_that_cannot_be_written_is_one_line(case, monkeypatch):
 def test_eval_results_failing_half_way_keep_the_earlier_pair(case, monkeypatch):
     from test_reliability_weights import DEPLOY, _eval_lmdb
     from posenet_euler.caffe.io import write_caffemodel
-    from posenet_euler.paper import evaluate
+    from posenet_euler.paper import eval_results, evaluate
 
     (case / "deploy.prototxt").write_text(DEPLOY)
     _eval_lmdb(case / "test_lmdb")
@@ -195,8 +195,8 @@ def test_eval_results_failing_half_way_keep_the_earlier_pair(case, monkeypatch):
         if len(calls) == 2:
             raise OSError(errno.ENOSPC, "No space left on device")
         return real(path, data, **kw)
-    real = evaluate.atomic_write
-    monkeypatch.setattr(evaluate, "atomic_write", second_fails)
+    real = eval_results.atomic_write
+    monkeypatch.setattr(eval_results, "atomic_write", second_fails)
     res.summary["created"] = "later"
     with pytest.raises(OutputError) as exc:
         evaluate.write_results(res, out, plots=False)

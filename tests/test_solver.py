@@ -346,6 +346,7 @@ def test_net_from_a_parsed_message_names_its_source():
     from posenet_euler.caffe.io import read_net_param
     from posenet_euler.errors import NetError
     msg = read_net_param('layer { name: "a" type: "Input" top: "x" input_param { shape { dim: 1 } } }'
-                         'layer { name: "a" type: "ReLU" bottom: "x" top: "y" }')
-    with pytest.raises(NetError, match=r"layer 'a' in nets/given\.prototxt: duplicate layer name"):
+                         'layer { name: "b" type: "ReLU" bottom: "nope" top: "y" }')
+    with pytest.raises(NetError, match=r"layer 'b' \(type ReLU\) in nets/given\.prototxt: unknown "
+                                       r"bottom blob 'nope'"):
         Net(msg, source="nets/given.prototxt")

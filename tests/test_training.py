@@ -35,7 +35,7 @@ def test_overrides_and_argument_errors(tmp_path):
         training.read_solver(str(solver), weights="w", snapshot="s")
     with pytest.raises(UsageError, match="--iterations must be >= 0"):
         training.read_solver(str(solver), iterations=-1)
-    with pytest.raises(ConfigError, match="no such file"):
+    with pytest.raises(ConfigError, match="no such solver file"):
         training.read_solver(str(tmp_path / "none.prototxt"))
     with pytest.raises(UsageError, match="either it or --gpu"):
         training.processes("0", 2, param)

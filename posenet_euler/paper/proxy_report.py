@@ -140,7 +140,7 @@ def seq_check_lines(results: dict) -> list[str]:
 
 
 def per_frame(runs, scene: str, model: str) -> dict | None:
-    from .evaluate import read_per_frame
+    from .eval_results import read_per_frame
 
     p = Path(runs) / scene / model / "per_frame.csv"
     return read_per_frame(p) if p.is_file() else None
