@@ -4,7 +4,7 @@ Each part runs in its own subprocess (own memory peak, own torch state, a timeou
 overall budget (default 840 s); a part that does not fit is recorded as skipped, never guessed.
 results.json is rewritten atomically after every part, so an interrupted run keeps what it measured.
 
-Parts, most important first: forward + backward of the full net at batch 8 and 64 with peak memory,
+Parts, most important first: forward + backward of the full net at batch 8, 32 and 64 with peak memory,
 ours and the hand-written module, each in a fresh process (bench/bench_step.py); the training
 iteration ours vs hand-written with the equality check (bench_train.py); deploy latency at batch 1
 (bench_infer.py); per-layer times at batch 64 (``posenet-euler time``'s code); start-up costs;
@@ -147,7 +147,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--budget", type=float, default=840.0, help="seconds for everything (840)")
     p.add_argument("--batch", type=int, default=8, help="training-iteration batch (8)")
-    p.add_argument("--batches", default="8,64", help="forward + backward batches (8,64)")
+    p.add_argument("--batches", default="8,32,64", help="forward + backward batches (8,32,64)")
     p.add_argument("--iters", type=int, default=5, help="timed iterations per runner (5)")
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--compile", action="store_true", help="also time torch.compile (~5 min cold)")
