@@ -29,9 +29,23 @@ from ..data.transform import DataTransformer
 from .base import Layer, register
 
 
-def _read_mean(path) -> np.ndarray:
+def layer_transformer(layer: Layer, tp) -> DataTransformer:
+    """Caffe's DataTransformer for a data layer's ``transform_param`` (Data, ImageData): the mean
+    file resolved beside the prototxt and read with :func:`posenet_euler.caffe.io.read_binaryproto`;
+    every error names the layer."""
     from ..caffe.io import read_binaryproto
-    return read_binaryproto(path)
+    mean = mean_src = None
+    if tp.mean_file:
+        mean_path = layer.ctx.resolve(tp.mean_file)
+        try:
+            mean = read_binaryproto(mean_path)
+        except Exception as exc:
+            raise layer.error(f"transform_param.mean_file: {exc}") from None
+        mean_src = str(mean_path)
+    try:
+        return DataTransformer(tp, layer.phase, mean, mean_src)
+    except DataError as exc:
+        raise layer.error(str(exc)) from None
 
 
 class BatchSource:
@@ -141,18 +155,7 @@ class DataLayer(Layer):
             # Caffe upgrades these only in V1 'layers'; a V2 layer's data_param copies are unread.
             log.warning(f"layer '{self.name}': data_param {', '.join(legacy)} ignored (as Caffe "
                         f"does for 'layer' definitions); put them in transform_param")
-        mean = mean_src = None
-        if tp.mean_file:
-            mean_path = self.ctx.resolve(tp.mean_file)
-            try:
-                mean = _read_mean(mean_path)
-            except Exception as exc:
-                raise self.error(f"transform_param.mean_file: {exc}") from None
-            mean_src = str(mean_path)
-        try:
-            self.transformer = DataTransformer(tp, self.phase, mean, mean_src)
-        except DataError as exc:
-            raise self.error(str(exc)) from None
+        self.transformer = layer_transformer(self, tp)
 
         world, rank = int(self.ctx.world_size), int(self.ctx.rank)
         n = len(self.reader)

@@ -14,29 +14,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..data.transform import DataTransformer
-from ..errors import DataError, PosenetEulerError
+from ..errors import DataError
 from ..inputs import check_input, read_input
 from .base import Layer, register
-
-
-def _transformer(layer: Layer, tp) -> DataTransformer:
-    """Caffe's DataTransformer (:mod:`posenet_euler.data.transform`), the mean file read with
-    :func:`posenet_euler.caffe.io.read_binaryproto`; errors name the layer."""
-    from ..caffe.io import read_binaryproto
-    mean = src = None
-    if tp.mean_file:
-        path = layer.ctx.resolve(tp.mean_file)
-        try:
-            mean = read_binaryproto(path)
-        except PosenetEulerError as exc:
-            raise DataError(f"layer '{layer.name}' (type {layer.TYPE}): cannot read mean file "
-                            f"{path}: {exc}") from None
-        src = str(path)
-    try:
-        return DataTransformer(tp, layer.phase, mean, src)
-    except DataError as exc:
-        raise layer.error(str(exc)) from None
+from .data import layer_transformer
 
 
 @register("ImageData")
@@ -86,7 +67,7 @@ class ImageDataLayer(Layer):
             if skip >= len(self.lines):
                 raise self.error(f"rand_skip drew {skip}, but the list has {len(self.lines)} images")
             self.pos = skip
-        self.transform = _transformer(self, self.param.transform_param)
+        self.transform = layer_transformer(self, self.param.transform_param)
         self.rng = np.random.default_rng([seed, int(self.ctx.rank)])   # mirror and crop draws
         first = self._read(self.lines[self.pos][0])
         c, h, w = self._check(first, self.lines[self.pos][0])
