@@ -11,6 +11,7 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterator, NamedTuple
 
 import numpy as np
 
@@ -278,38 +279,52 @@ def read_cambridge(folder: str | os.PathLike, splits=SPLITS) -> Scene:
         split_file = folder / f"dataset_{split}.txt"
         text = _read_split(split_file, CAMBRIDGE_LAYOUT)
         frames: list[Frame] = []
-        for lineno, line in enumerate(text.splitlines(), 1):
-            if lineno <= 3:          # the 3 header lines, skipped as PoseNet's script does
-                continue
-            s = line.strip()
-            if not s:
-                continue
-            toks = s.split()
-            where = f"{split_file}:{lineno}"
-            if len(toks) != 8:
-                raise DataError(f"{where}: expected 'image X Y Z W P Q R' (8 fields), got "
-                                f"{len(toks)}: '{s}'")
-            try:
-                vals = [float(t) for t in toks[1:]]
-            except ValueError:
-                raise DataError(f"{where}: not a number in '{s}'") from None
-            if not all(math.isfinite(v) for v in vals):
-                raise DataError(f"{where}: non-finite value (NaN or inf) in the pose: '{s}'")
-            q = np.array(vals[3:], dtype=np.float64)
-            if np.linalg.norm(q) < 1e-6:
-                raise DataError(f"{where}: zero quaternion '{' '.join(toks[4:])}'")
-            image = folder / toks[0]
+        for line in posenet_pose_lines(text, split_file):
+            where = line.where
+            if np.linalg.norm(line.quat) < 1e-6:
+                raise DataError(f"{where}: zero quaternion '{' '.join(line.fields[4:])}'")
+            image = folder / line.fields[0]
             if not image.is_file():
                 if not os.path.lexists(image):
                     raise DataError(f"{where}: image {image} not found")
                 check_input(image, "image", None, DataError)       # a FIFO, a folder: named
-            frames.append(Frame(image=image, name=toks[0], position=np.array(vals[:3]), quat=q,
-                                source=where))
+            frames.append(Frame(image=image, name=line.fields[0], position=line.position,
+                                quat=line.quat, source=where))
         if not frames:
             raise DataError(f"{split_file}: no frames listed after the 3 header lines")
         scene.frames[split] = frames
         scene.split_files[split] = split_file
     return scene
+
+
+class PoseLine(NamedTuple):
+    lineno: int
+    where: str                  # "file:line"
+    fields: list[str]           # the 8 fields as written: image X Y Z W P Q R
+    position: np.ndarray        # (3,)
+    quat: np.ndarray            # (4,) w x y z as written
+
+
+def posenet_pose_lines(text: str, path) -> Iterator[PoseLine]:
+    """PoseNet's pose-list format (Cambridge Landmarks' ``dataset_*.txt``, PoseNet's 7-Scenes
+    split files): 3 header lines, then ``image X Y Z W P Q R`` per frame, each field checked
+    (count, numbers, finite); the caller checks the quaternion as its dataset needs."""
+    for lineno, line in enumerate(text.splitlines(), 1):
+        s = line.strip()
+        if lineno <= 3 or not s:        # the 3 header lines, skipped as PoseNet's script does
+            continue
+        toks = s.split()
+        where = f"{path}:{lineno}"
+        if len(toks) != 8:
+            raise DataError(f"{where}: expected 'image X Y Z W P Q R' (8 fields), got "
+                            f"{len(toks)}: '{s}'")
+        try:
+            vals = [float(t) for t in toks[1:]]
+        except ValueError:
+            raise DataError(f"{where}: not a number in '{s}'") from None
+        if not all(math.isfinite(v) for v in vals):
+            raise DataError(f"{where}: non-finite value (NaN or inf) in the pose: '{s}'")
+        yield PoseLine(lineno, where, toks, np.array(vals[:3]), np.array(vals[3:], dtype=np.float64))
 
 
 # -- rotations ----------------------------------------------------------------------------------

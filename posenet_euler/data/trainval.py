@@ -31,7 +31,6 @@ manifest records the largest difference, so the assumption is checked whenever i
 """
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 
@@ -41,7 +40,7 @@ from .. import log
 from ..errors import DataError
 from ..pose import geometry
 from ..inputs import check_input, read_input
-from .scenes import SPLIT_LIMIT, Frame, Scene, data_root, read_pose_matrix
+from .scenes import SPLIT_LIMIT, Frame, Scene, data_root, posenet_pose_lines, read_pose_matrix
 
 SOURCE = "posenet-trainval"
 # Our split names -> PoseNet's file suffixes ("val" is PoseNet's test split).
@@ -77,26 +76,11 @@ def read_split_file(path) -> list[tuple[str, np.ndarray, np.ndarray, int]]:
     except UnicodeDecodeError as exc:
         raise DataError(f"{path}: cannot read the split file ({exc})") from None
     out = []
-    for lineno, line in enumerate(text.splitlines(), 1):
-        s = line.strip()
-        if lineno <= 3 or not s:        # the 3 header lines, skipped as PoseNet's script does
-            continue
-        toks = s.split()
-        where = f"{path}:{lineno}"
-        if len(toks) != 8:
-            raise DataError(f"{where}: expected 'image X Y Z W P Q R' (8 fields), got "
-                            f"{len(toks)}: '{s}'")
-        try:
-            vals = [float(t) for t in toks[1:]]
-        except ValueError:
-            raise DataError(f"{where}: not a number in '{s}'") from None
-        if not all(math.isfinite(v) for v in vals):
-            raise DataError(f"{where}: non-finite value (NaN or inf) in the pose: '{s}'")
-        q = np.array(vals[3:], dtype=np.float64)
-        if abs(np.linalg.norm(q) - 1.0) > 1e-2:
-            raise DataError(f"{where}: quaternion W P Q R has norm {np.linalg.norm(q):.6g}, not 1 "
-                            f"(is this a PoseNet split file?)")
-        out.append((toks[0].lstrip("/"), np.array(vals[:3]), q, lineno))
+    for line in posenet_pose_lines(text, path):
+        if abs(np.linalg.norm(line.quat) - 1.0) > 1e-2:
+            raise DataError(f"{line.where}: quaternion W P Q R has norm "
+                            f"{np.linalg.norm(line.quat):.6g}, not 1 (is this a PoseNet split file?)")
+        out.append((line.fields[0].lstrip("/"), line.position, line.quat, line.lineno))
     if not out:
         raise DataError(f"{path}: no frames listed after the 3 header lines")
     return out
