@@ -75,28 +75,14 @@ def temp_name(path: str | os.PathLike) -> Path:
 
 
 def _temp_pattern(name: str) -> re.Pattern:
-    return re.compile(rf"^\.{re.escape(name)}\.tmp-(\d+)(?:-\d+)?$")
+    return re.compile(rf"^\.{re.escape(name)}\.tmp-(?P<pid>\d+)(?:-\d+)?$")
 
 
 def clean_stale_temps(path: str | os.PathLike) -> list[Path]:
     """Remove the temporary files of ``path`` whose writing process is gone (a kill -9 leaves
     them); another live process's temporaries are left alone.  Returns what was removed."""
     path = Path(path)
-    removed: list[Path] = []
-    try:
-        entries = list(path.parent.iterdir())
-    except OSError:
-        return removed
-    pattern = _temp_pattern(path.name)
-    for p in entries:
-        m = pattern.match(p.name)
-        if m and not pid_alive(int(m.group(1))):
-            try:
-                p.unlink()
-                removed.append(p)
-            except OSError:
-                pass
-    return removed
+    return clean_stale_matching(path.parent, _temp_pattern(path.name))
 
 
 def describe_os_error(exc: OSError) -> str:
