@@ -1,0 +1,122 @@
+"""Results files: where every published number comes from.
+
+A results file is JSON with the figures of one command's run and a ``meta`` block that says how
+to make them again::
+
+    {"meta": {"command": ["posenet-euler", "table1-proxy", "DIR", "--iterations", "1500"],
+              "make": {"target": "table1-proxy", "vars": {"TRAINVAL": "DIR"}},   # or null
+              "commit": "2147b10…", "dirty": false,
+              "settings": {...},                # what the run was asked to do
+              "date": "2026-12-21T15:02:11Z", "machine": {...},
+              "wall_s": 2529.4, "load": {"start": 0.31, "end": 1.05, "cpus": 2}},
+     ... the figures ...}
+
+``Provenance`` is started before the work and finished after it (wall time and the 1-minute load
+at both ends); ``write_results`` writes atomically. ``tools/docs.py`` renders the tables of
+README.md and docs/ from these files (``make docs``), and ``tests/test_docs.py`` fails when a
+document or a results file's command disagrees with what the repository does today.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+from .errors import ConfigError
+from .files import atomic_write
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def git_state(cwd: str | os.PathLike = REPO) -> tuple[str | None, bool]:
+    """(HEAD's commit, whether tracked files differ from it); (None, False) outside a checkout."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=10, cwd=cwd).stdout.strip() or None
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                                    capture_output=True, text=True, timeout=30,
+                                    cwd=cwd).stdout.strip()) if head else False
+        return head, dirty
+    except (OSError, subprocess.SubprocessError):
+        return None, False
+
+
+def machine() -> dict:
+    """What the figures were measured on: CPU model, logical CPUs, memory, Python, torch."""
+    info = {"cpus": os.cpu_count(), "platform": platform.platform(),
+            "python": platform.python_version()}
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                info["cpu_model"] = line.split(":", 1)[1].strip()
+                break
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal:"):
+                info["memory_gib"] = round(int(line.split()[1]) / 2**20, 1)
+                break
+    except OSError:
+        pass
+    try:
+        from importlib.metadata import version
+        info["torch"] = version("torch")
+    except Exception:  # noqa: BLE001 - torch not installed: the record says so
+        info["torch"] = None
+    return info
+
+
+def load_now() -> float:
+    """The 1-minute load average (what ``uptime`` prints first)."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return float("nan")
+
+
+class Provenance:
+    """Start before the work, ``meta()`` after it: the ``meta`` block of a results file."""
+
+    def __init__(self, command: list[str], settings: dict, make: dict | None = None):
+        self.command = [str(c) for c in command]
+        self.settings = dict(settings)
+        self.make = make
+        self.started = time.monotonic()
+        self.date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+        self.load_start = load_now()
+
+    def meta(self, wall_s: float | None = None) -> dict:
+        commit, dirty = git_state()
+        return {"command": self.command, "make": self.make, "commit": commit, "dirty": dirty,
+                "settings": self.settings, "date": self.date, "machine": machine(),
+                "wall_s": round(time.monotonic() - self.started if wall_s is None else wall_s, 1),
+                "load": {"start": self.load_start, "end": load_now(), "cpus": os.cpu_count()}}
+
+
+META_KEYS = ("command", "make", "commit", "settings", "date", "machine", "wall_s", "load")
+
+
+def write_results(path: str | os.PathLike, figures: dict, provenance: Provenance | dict,
+                  *, wall_s: float | None = None) -> Path:
+    """``figures`` with its ``meta`` block into ``path`` (JSON, atomically)."""
+    meta = provenance.meta(wall_s) if isinstance(provenance, Provenance) else dict(provenance)
+    body = {"meta": meta, **{k: v for k, v in figures.items() if k != "meta"}}
+    return atomic_write(path, json.dumps(body, indent=1, sort_keys=False, allow_nan=False) + "\n",
+                        what="results file")
+
+
+def read_results(path: str | os.PathLike) -> dict:
+    """A results file, its ``meta`` block checked for every key ``META_KEYS`` names."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{path}: cannot read the results file ({exc})") from None
+    meta = data.get("meta") if isinstance(data, dict) else None
+    missing = [k for k in META_KEYS if not isinstance(meta, dict) or k not in meta]
+    if missing:
+        raise ConfigError(f"{path}: results file without meta {', '.join(missing)}; "
+                          "every published number needs its command, commit and settings")
+    return data
