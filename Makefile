@@ -12,6 +12,8 @@
 #   make sweep              β / w2 sensitivity of both losses (small nets)
 #   make baselines TRAINVAL=DIR   mean pose, oracle, Euler statistics of PoseNet's 7-Scenes splits
 #   make table1-proxy TRAINVAL=DIR  Table 1 proxy: synthetic room along the real trajectories
+#   make export MODEL=posenet_euler WEIGHTS=w.caffemodel ONNX=out.onnx [LMDB=data/lmdb/fire]
+#                           deploy net + weights -> ONNX (MODEL: a caffe_models name or a prototxt)
 #   make bench [ARGS=--compile]  benchmarks -> bench/results.json (~4 min on 2 cores)
 # ITERS overrides the solver's max_iter (the paper nets: 30000). CPU cost measured on 2 cores
 # (experiments/solver_readings.md): a full GoogLeNet paper net at batch 64 ~6.1 s/iteration
@@ -51,10 +53,10 @@ GPUFLAG = $(if $(GPU),--gpu $(GPU))
 ITERFLAG = $(if $(ITERS),--iterations $(ITERS))
 
 .PHONY: help install test test-fast demo synth lmdb train reproduce table1 sweep bench clean \
-        baselines table1-proxy
+        baselines table1-proxy export
 
 help:
-	@sed -n '2,20p' Makefile
+	@sed -n '2,22p' Makefile
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/pip install -q pip==26.3
@@ -124,6 +126,13 @@ table1-proxy: $(STAMP)
 	$(CLI) table1-proxy $(TRAINVAL) --data $(DATA)/proxy --runs $(RUNS)/proxy \
 	    --every $(PROXY_EVERY) --iterations $(PROXY_ITERS) --beta $(BETA_DEFAULT) \
 	    $(if $(PROXY_SEQ_CHECK),--seq-check $(PROXY_SEQ_CHECK))
+
+ONNX     ?=
+LMDB     ?=
+DEPLOY = $(if $(filter %.prototxt,$(MODEL)),$(MODEL),caffe_models/$(MODEL)/deploy.prototxt)
+export: $(STAMP)
+	@test -n "$(WEIGHTS)" -a -n "$(ONNX)" || { echo "make export: set WEIGHTS=… and ONNX=…"; exit 2; }
+	$(CLI) export --model $(DEPLOY) --weights $(WEIGHTS) --onnx $(ONNX) $(if $(LMDB),--lmdb $(LMDB))
 
 bench: $(STAMP)
 	$(PY) bench/run.py $(ARGS)

@@ -40,6 +40,10 @@ class NetError(PosenetEulerError):
     """A net that cannot be built (the message names the layer)."""
 
 
+class ExportError(PosenetEulerError):
+    """A net that cannot be exported to ONNX (the message names the layer, its type and why)."""
+
+
 class DataError(PosenetEulerError):
     """Input data (LMDB, image list, HDF5 source) that cannot be read or does not fit."""
 
