@@ -18,17 +18,18 @@ import contextlib
 import math
 from dataclasses import dataclass
 
-import torch
-
 from . import log
 from .errors import ConfigError
 
-AMP_DTYPES = {"bf16": torch.bfloat16, "bfloat16": torch.bfloat16,
-              "fp16": torch.float16, "float16": torch.float16, "half": torch.float16}
+# torch is imported where it is used: the CLI registers these flags at start-up, and
+# `predict --onnx` runs without torch installed.
+AMP_DTYPES = {"bf16": "bfloat16", "bfloat16": "bfloat16",
+              "fp16": "float16", "float16": "float16", "half": "float16"}
 
 
 def compile_available() -> tuple[bool, str]:
     """(usable, why not): torch.compile needs torch >= 2.0 and, for inductor on CPU, a C++ compiler."""
+    import torch
     if not hasattr(torch, "compile"):
         return False, f"torch {torch.__version__} has no torch.compile"
     import importlib
@@ -48,6 +49,7 @@ def compile_available() -> tuple[bool, str]:
 
 
 def _to_channels_last(t):
+    import torch
     if torch.is_tensor(t) and t.dim() == 4:
         return t.contiguous(memory_format=torch.channels_last)
     return t
@@ -68,7 +70,7 @@ class FastPath:
             self.amp = None
         if self.amp is not None and self.amp not in AMP_DTYPES:
             raise ConfigError(f"--amp '{self.amp}': use bf16 or fp16 (or leave it out for float32)")
-        self._device = torch.device("cpu")
+        self._device = None                # torch.device("cpu") until apply() says otherwise
         self._scale = 2.0 ** 16            # fp16 dynamic loss scale, as torch.amp.GradScaler starts
         self._good_steps = 0
         self.skipped_steps = 0
@@ -80,7 +82,8 @@ class FastPath:
 
     @property
     def amp_dtype(self) -> torch.dtype | None:
-        return AMP_DTYPES[self.amp] if self.amp else None
+        import torch
+        return getattr(torch, AMP_DTYPES[self.amp]) if self.amp else None
 
     def describe(self) -> str:
         parts = []
@@ -107,6 +110,7 @@ class FastPath:
         """Prepare ``net`` (in place: memory format) and return the callable to run its forward:
         ``run(**inputs)`` returns what ``net.forward`` returns and sets ``net.blobs`` / ``net.loss``.
         With nothing enabled it is ``net`` itself."""
+        import torch
         dev = net.device() if hasattr(net, "device") else next(net.parameters()).device
         self._device = torch.device(dev)
         if not self.enabled:
@@ -163,7 +167,8 @@ class FastPath:
         """The autocast context for forward passes (a no-op context without ``amp``)."""
         if not self.amp:
             return contextlib.nullcontext()
-        dev = torch.device(device) if device is not None else self._device
+        import torch
+        dev = torch.device(device if device is not None else (self._device or "cpu"))
         return torch.autocast(device_type=dev.type, dtype=self.amp_dtype)
 
     # -- backward with fp16 loss scaling ------------------------------------------------------------
@@ -173,6 +178,7 @@ class FastPath:
         scale is then halved, every diff cleared), True otherwise.  Diffs already accumulated
         (earlier ``iter_size`` passes, unscaled already) are set aside so only this pass's are
         unscaled, then added back."""
+        import torch
         if self.amp_dtype != torch.float16:
             loss.backward()
             return True

@@ -5,8 +5,6 @@ import numpy as np
 
 from .. import fastpath, log
 from ..errors import UsageError
-from ..net import Net
-from ..devices import select_device
 
 
 def register(sub):
@@ -25,6 +23,8 @@ def register(sub):
 def run(args) -> int:
     if args.iterations < 1:
         raise UsageError("--iterations must be at least 1")
+    from ..devices import select_device
+    from ..net import Net
     from ..profile import benchmark
 
     fast = fastpath.FastPath.from_args(args)

@@ -43,21 +43,38 @@ def _mean_crop(mean: np.ndarray, c: int, h: int, w: int, where: str) -> np.ndarr
     return m[:, y:y + h, x:x + w]
 
 
-def predict(images, model, weights, *, lmdb=None, mean=None, resize=None, gpu=None
-            ) -> list[Prediction]:
-    """One :class:`Prediction` per image file."""
+def _prepared(path, size, c, h, w, mean_arr) -> np.ndarray:
+    """One image as the net's input: resized as the LMDB, centre crop, minus the mean (1, C, H, W)."""
     import cv2
-    import torch
 
-    from ..caffe.io import read_binaryproto
-    from ..data.labels import quat_of_rotation
     from ..data.lmdb_writer import resize_image
-    from ..data.manifest import Manifest, parse_resize
-    from ..devices import select_device
     from ..inputs import check_input
-    from ..pose import geometry
-    from .eval_net import detect_head_blobs, input_shape, load_net, prepare_net_param
+    check_input(path, "image", None, DataError)     # a FIFO would block cv2.imread
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DataError(f"{path}: cannot read this image")
+    img = resize_image(img, size).transpose(2, 0, 1).astype(np.float32)
+    if img.shape[0] != c or img.shape[1] < h or img.shape[2] < w:
+        raise DataError(f"{path}: resized to {img.shape[2]}x{img.shape[1]}x{img.shape[0]}, "
+                        f"smaller than the net input {w}x{h}x{c}")
+    y, x = (img.shape[1] - h) // 2, (img.shape[2] - w) // 2
+    return np.ascontiguousarray((img[:, y:y + h, x:x + w] - mean_arr)[None])
 
+
+def _prediction(path, pos, rot, conv, dataset, rot_blob) -> Prediction:
+    from ..data.labels import quat_of_rotation
+    from ..pose import geometry
+    pos, rot = np.asarray(pos, dtype=np.float64), np.asarray(rot, dtype=np.float64)
+    q = quat_of_rotation(rot, conv, dataset, f"blob '{rot_blob}'")
+    # Angles of the LMDB's convention, as eval's per_frame.csv gives them.
+    ang = (geometry.wrap_degrees(rot) if rot.shape[-1] == 3
+           else conv.label_from_matrix(geometry.quat_to_matrix(q), tol=None))
+    return Prediction(str(path), pos, np.asarray(ang), q, conv)
+
+
+def _settings(lmdb, mean, resize):
+    """(manifest or None, dataset, convention, resize, mean path) from --lmdb/--mean/--resize."""
+    from ..data.manifest import Manifest, parse_resize
     manifest = None
     if lmdb:
         manifest = Manifest.find(lmdb)
@@ -67,6 +84,19 @@ def predict(images, model, weights, *, lmdb=None, mean=None, resize=None, gpu=No
     conv = manifest.euler_convention() if manifest else for_dataset(dataset)
     size = parse_resize(resize or (manifest and manifest.resize) or "455x256")
     mean_path = mean or (manifest.mean_path() if manifest else None)
+    return manifest, dataset, conv, size, mean_path
+
+
+def predict(images, model, weights, *, lmdb=None, mean=None, resize=None, gpu=None
+            ) -> list[Prediction]:
+    """One :class:`Prediction` per image file."""
+    import torch
+
+    from ..caffe.io import read_binaryproto
+    from ..devices import select_device
+    from .eval_net import detect_head_blobs, input_shape, load_net, prepare_net_param
+
+    _, dataset, conv, size, mean_path = _settings(lmdb, mean, resize)
     net_param, _ = prepare_net_param(model)
     c, h, w = input_shape(net_param)
     xyz_blob, rot_blob = detect_head_blobs(net_param)
@@ -74,23 +104,58 @@ def predict(images, model, weights, *, lmdb=None, mean=None, resize=None, gpu=No
     net = load_net(net_param, weights, select_device(gpu, quiet=True), (xyz_blob, rot_blob))
     out = []
     for path in images:
-        check_input(path, "image", None, DataError)     # a FIFO would block cv2.imread
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise DataError(f"{path}: cannot read this image")
-        img = resize_image(img, size).transpose(2, 0, 1).astype(np.float32)
-        if img.shape[1] < h or img.shape[2] < w:
-            raise DataError(f"{path}: resized to {img.shape[2]}x{img.shape[1]}, smaller than the "
-                            f"net input {w}x{h}")
-        y, x = (img.shape[1] - h) // 2, (img.shape[2] - w) // 2
-        x_in = (img[:, y:y + h, x:x + w] - mean_arr)[None]
+        x_in = _prepared(path, size, c, h, w, mean_arr)
         with torch.no_grad():
-            net.forward(data=torch.from_numpy(np.ascontiguousarray(x_in)))
-        pos = net.blobs[xyz_blob][0].cpu().numpy().astype(np.float64)
-        rot = net.blobs[rot_blob][0].cpu().numpy().astype(np.float64)
-        q = quat_of_rotation(rot, conv, dataset, f"blob '{rot_blob}'")
-        # Angles of the LMDB's convention, as eval's per_frame.csv gives them.
-        ang = (geometry.wrap_degrees(rot) if rot.shape[-1] == 3
-               else conv.label_from_matrix(geometry.quat_to_matrix(q), tol=None))
-        out.append(Prediction(str(path), pos, np.asarray(ang), q, conv))
+            net.forward(data=torch.from_numpy(x_in))
+        out.append(_prediction(path, net.blobs[xyz_blob][0].cpu().numpy(),
+                               net.blobs[rot_blob][0].cpu().numpy(), conv, dataset, rot_blob))
+    return out
+
+
+def predict_onnx(images, onnx_path, *, lmdb=None, mean=None, resize=None) -> list[Prediction]:
+    """:func:`predict` from an exported ONNX file alone, in onnxruntime (CPU), without torch: the
+    file's metadata gives the mean image, the resize, the label layout and convention, and the
+    head's blobs; ``lmdb`` / ``mean`` / ``resize`` override them as in :func:`predict`."""
+    import onnx
+    import onnxruntime as ort
+
+    from ..caffe.io import read_binaryproto
+    from ..data.manifest import parse_resize
+    from ..export import metadata
+    from ..inputs import check_input
+    from ..pose.conventions import EulerConvention
+
+    check_input(onnx_path, "ONNX file", None, DataError)
+    try:
+        proto = onnx.load(str(onnx_path), load_external_data=False)
+    except Exception as exc:        # onnx raises DecodeError / ValueError variants
+        raise DataError(f"{onnx_path}: not an ONNX file ({exc})") from None
+    doc = metadata.read(proto, str(onnx_path))
+    _, dataset, conv, size, mean_path = _settings(lmdb, mean, resize)
+    if not lmdb:
+        dataset = doc.get("dataset", dataset)
+        conv = EulerConvention.from_dict(doc["euler_convention"], where=str(onnx_path))
+        size = parse_resize(resize or doc.get("resize") or "455x256")
+    (in_name, shape), = list(doc["inputs"].items())[:1]
+    c, h, w = shape[1:]
+    if mean_path:
+        mean_arr = _mean_crop(read_binaryproto(mean_path), c, h, w, mean_path)
+    else:
+        full = metadata.mean_image(doc, str(onnx_path))
+        mean_arr = _mean_crop(full, c, h, w, f"{onnx_path} (metadata)") if full is not None else 0.0
+    sess = ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"])
+    names = [o.name for o in sess.get_outputs()]
+    xyz_blob, rot_blob = doc["xyz_blob"], doc["rot_blob"]
+    if not (xyz_blob and rot_blob):
+        raise DataError(f"{onnx_path}: its metadata records no pose head (no xyz and rot "
+                        f"outputs), so there is no pose to print")
+    for b in (xyz_blob, rot_blob):
+        if b not in names:
+            raise DataError(f"{onnx_path}: metadata names output '{b}', the graph has "
+                            f"{', '.join(names)}")
+    out = []
+    for path in images:
+        pos, rot = sess.run([xyz_blob, rot_blob], {in_name: _prepared(path, size, c, h, w,
+                                                                      mean_arr)})
+        out.append(_prediction(path, pos[0], rot[0], conv, dataset, rot_blob))
     return out
