@@ -9,7 +9,8 @@
 ``caffe.io``, ``caffe.proto(.caffe_pb2)`` and ``caffe.net_spec`` bound to this package
 (:mod:`.__main__`). Module level as caffe/__init__.py: TRAIN, TEST, set_mode_cpu/gpu, set_device,
 set_random_seed, Net, the solvers, get_solver, Layer (Python layers), io, proto, layers (L),
-params (P), NetSpec, to_proto, layer_type_list, init_log, log, Timer.
+params (P), NetSpec, to_proto, layer_type_list, init_log, log, Timer, Classifier, Detector,
+coord_map; ``caffe.draw`` is imported on its own, as in Caffe (it needs pydot).
 """
 from __future__ import annotations
 
@@ -19,7 +20,9 @@ from .. import log as _log
 from ..caffe import caffe_pb2 as _pb2
 from ..layers.base import known_types as _known_types
 from ..layers.python_layer import Blob, Layer
-from . import io, net_spec, proto
+from . import coord_map, io, net_spec, proto
+from .classifier import Classifier
+from .detector import Detector
 from .net import Net
 from .net_spec import NetSpec, layers, params, to_proto
 from .solver import (AdaDeltaSolver, AdaGradSolver, AdamSolver, NesterovSolver, RMSPropSolver,
@@ -102,4 +105,5 @@ __all__ = ["TRAIN", "TEST", "Net", "Blob", "Layer", "SGDSolver", "NesterovSolver
            "RMSPropSolver", "AdaDeltaSolver", "AdamSolver", "get_solver", "set_mode_cpu",
            "set_mode_gpu", "set_device", "set_random_seed", "layer_type_list", "init_log", "log",
            "Timer", "io", "proto", "net_spec", "layers", "params", "NetSpec", "to_proto",
+           "Classifier", "Detector", "coord_map",
            "__version__"]

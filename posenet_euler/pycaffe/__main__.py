@@ -1,7 +1,8 @@
 """``python -m posenet_euler.pycaffe SCRIPT [ARGS]``: run a pycaffe script unchanged.
 
-``import caffe``, ``caffe.io``, ``caffe.proto.caffe_pb2``, ``caffe.net_spec`` (and ``from caffe
-import layers as L``) resolve to posenet_euler.pycaffe whatever the script puts on sys.path.
+``import caffe``, ``caffe.io``, ``caffe.proto.caffe_pb2``, ``caffe.net_spec``, ``caffe.draw``,
+``caffe.coord_map``, ``caffe.classifier``, ``caffe.detector`` (and ``from caffe import layers as
+L``) resolve to posenet_euler.pycaffe whatever the script puts on sys.path.
 ``-m MODULE [ARGS]`` runs a module the same way (e.g. ``-m unittest test_net``). As ``python
 SCRIPT`` does, the script's folder comes first on sys.path and sys.argv is ``[SCRIPT, ARGS...]``.
 """
@@ -18,11 +19,15 @@ def install_aliases() -> None:
     """Bind the module names pycaffe scripts import to this package."""
     import posenet_euler.pycaffe as caffe
     from posenet_euler.caffe import caffe_pb2
-    from posenet_euler.pycaffe import io, net, net_spec, proto
+    from posenet_euler.pycaffe import (classifier, coord_map, detector, draw, io, net, net_spec,
+                                       proto)
     names = {"caffe": caffe, "caffe.io": io, "caffe.proto": proto,
-             "caffe.proto.caffe_pb2": caffe_pb2, "caffe.net_spec": net_spec, "caffe.pycaffe": net}
+             "caffe.proto.caffe_pb2": caffe_pb2, "caffe.net_spec": net_spec, "caffe.pycaffe": net,
+             "caffe.draw": draw, "caffe.coord_map": coord_map, "caffe.classifier": classifier,
+             "caffe.detector": detector}
     for name, module in names.items():
         sys.modules[name] = module
+    caffe.draw = draw       # `import caffe.draw` binds the attribute, as Python's import would
 
 
 def main(argv: list[str] | None = None) -> int:
