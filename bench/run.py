@@ -199,6 +199,9 @@ def main(argv=None) -> int:
     step("train", train_cmd, 260, 240)
     step("infer", [str(HERE / "bench_infer.py")] + (["--frames", "10", "--warmup", "2"]
                                                      if a.quick else []), 150, 200)
+    # ONNX export per shipped deploy net: cost, onnxruntime vs Net difference, batch-1 latency.
+    step("onnx", [str(HERE / "bench_onnx.py")] + (["--frames", "6", "--warmup", "1"]
+                                                   if a.quick else []), 240, 170)
     step("layers", [str(HERE / "bench_layers.py"), "--batch", "8" if a.quick else "64",
                     "--iterations", "1"], 150, 170)
     step("startup", [str(HERE / "bench_startup.py"), "--batch", str(a.batch)], 120, 150)
