@@ -9,8 +9,9 @@ batch 1 and 4, then batch-1 latency of onnxruntime (CPU provider, as many intra-
 uses) and of ``Net.forward`` under ``torch.no_grad()``, timed in turns one frame each so that load
 from other processes hits both alike. Median and p90 are over the timed frames of this one run.
 
-``python bench/bench_onnx.py [--frames 40] [--warmup 5] [--nets a,b] [--out FILE]`` prints the
-figures as JSON (with ``--out``, writes them with a ``meta`` block, posenet_euler.results).
+``python bench/bench_onnx.py [--frames 40] [--warmup 5] [--nets a,b] [--threads N] [--out FILE]``
+prints the figures as JSON (with ``--out``, also writes them with a ``meta`` block,
+posenet_euler.results).
 """
 from __future__ import annotations
 
@@ -83,7 +84,8 @@ def measure(name: str, frames: int, warmup: int, tmp: Path) -> dict:
         with torch.no_grad():
             ref = {k: v.numpy() for k, v in net.forward(**{inp: torch.from_numpy(x)}).items()}
         got = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, {inp: x})))
-        diffs[str(n)] = float(f"{max(np.abs(got[k] - r).max() / max(np.abs(r).max(), 1e-30) for k, r in ref.items()):.3g}")
+        worst = max(np.abs(got[k] - r).max() / max(np.abs(r).max(), 1e-30) for k, r in ref.items())
+        diffs[str(n)] = float(f"{worst:.3g}")
     x = rng.normal(0.0, 60.0, (1,) + shape).astype(np.float32)
     xt = torch.from_numpy(x)
 
@@ -112,11 +114,37 @@ def measure(name: str, frames: int, warmup: int, tmp: Path) -> dict:
             "onnx_vs_net_median": round(lat["onnx"]["median_ms"] / lat["net"]["median_ms"], 3)}
 
 
+def markdown(results: dict) -> str:
+    """The README table of a results file of this script (tools/docs.py renders it)."""
+    meta = results["meta"]
+    rows = ["| net | layers -> ONNX nodes | parameters | .onnx | export | max rel. diff "
+            "batch 1 / 4 | batch 1, onnxruntime: median / p90 | Net: median / p90 | ratio |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    for name, r in results["nets"].items():
+        o, n = r["latency_batch1"]["onnx"], r["latency_batch1"]["net"]
+        rows.append(f"| `{name}` | {r['layers']} -> {r['nodes']} | {r['parameters']:,} | "
+                    f"{r['onnx_mib']} MiB | {r['export_s']} s | {r['max_rel_diff']['1']:.1e} / "
+                    f"{r['max_rel_diff']['4']:.1e} | {o['median_ms']} / {o['p90_ms']} ms | "
+                    f"{n['median_ms']} / {n['p90_ms']} ms | {r['onnx_vs_net_median']} |")
+    m, load = meta["machine"], meta["load"]
+    rows.append("")
+    rows.append(f"`{' '.join(meta['command'])}` ({meta['date'][:10]}, commit "
+                f"{(meta['commit'] or '?')[:7]}, {m.get('cpus')} CPUs {m.get('cpu_model', '')}, "
+                f"torch {results['torch']} with {results['threads']} threads, onnxruntime "
+                f"{results['onnxruntime']}; load average {load['start']} -> {load['end']} on "
+                f"{load['cpus']} CPUs, so both runners were slowed alike; {meta['wall_s']} s); "
+                f"{r['latency_batch1']['onnx']['frames']} frames per runner, timed in turns.")
+    return "\n".join(rows) + "\n"
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--frames", type=int, default=40, help="timed frames per runner and net (40)")
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--nets", default=",".join(NETS))
+    p.add_argument("--threads", type=int, default=0,
+                   help="intra-op threads of both runners (default: torch's default); 1 keeps "
+                        "a shared machine's load from hitting one runner's thread barriers")
     p.add_argument("--out", help="write the figures with a meta block here (else: stdout only)")
     a = p.parse_args(argv)
     import onnxruntime
@@ -127,9 +155,12 @@ def main(argv=None) -> int:
     keep_freed_memory()     # as the posenet-euler command does (bench_infer.py likewise)
     from posenet_euler.results import Provenance, write_results
     log.set_stream(open("/dev/null", "w"))     # Net's build lines are not figures
+    if a.threads > 0:
+        torch.set_num_threads(a.threads)
     prov = Provenance(["python", "bench/bench_onnx.py", *(argv if argv is not None
                                                           else sys.argv[1:])],
-                      {"frames": a.frames, "warmup": a.warmup, "nets": a.nets})
+                      {"frames": a.frames, "warmup": a.warmup, "nets": a.nets,
+                       "threads": a.threads or "default"})
     res = {"batch": 1, "threads": torch.get_num_threads(), "torch": torch.__version__,
            "onnxruntime": onnxruntime.__version__, "nets": {}}
     with tempfile.TemporaryDirectory() as tmp:

@@ -135,7 +135,7 @@ def export_onnx(model, weights, out, *, lmdb=None, mean=None) -> Exported:
             raise ModelFileError(f"{w}: has no weights for layer(s) {', '.join(res['missing'])} "
                                  f"of net '{net.name}'; is it the right model?")
     proto = build_model(net.eval())            # a layer that cannot be exported stops here
-    inputs = {n: list(net.blob_shapes[n]) for n in net.inputs}
+    inputs = {n: ["batch"] + list(net.blob_shapes[n][1:]) for n in net.inputs}
     doc = metadata.describe(net_param, inputs, list(net.outputs), model=model, lmdb=lmdb,
                             mean=mean)
     if doc["label_layout"] is None and doc["rot_blob"]:  # no manifest, no model.json

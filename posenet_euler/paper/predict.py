@@ -44,7 +44,8 @@ def _mean_crop(mean: np.ndarray, c: int, h: int, w: int, where: str) -> np.ndarr
 
 
 def _prepared(path, size, c, h, w, mean_arr) -> np.ndarray:
-    """One image as the net's input: resized as the LMDB, centre crop, minus the mean (1, C, H, W)."""
+    """One image as the net's input (1, C, H, W): resized as the LMDB, centre crop, minus the
+    mean."""
     import cv2
 
     from ..data.lmdb_writer import resize_image
