@@ -261,3 +261,35 @@ def test_unknown_type_is_caffes_message(tmp_path):
     (tmp_path / "net.prototxt").write_text(PYLAYER.replace('"Python"', '"NoSuchType"'))
     with pytest.raises(NetError, match="NoSuchType"):
         export_onnx(tmp_path / "net.prototxt", "w", tmp_path / "o.onnx")
+
+
+def _deploy_of_posenet_v1():
+    """PoseNet's released V1 training net (caffe_models/posenet_original) as a deploy net: Data ->
+    Input (data only), the label's Slice and the losses dropped; no other change."""
+    from posenet_euler.caffe.io import read_net_param
+    from posenet_euler.paper.net_edits import replace_data_with_inputs
+    net_param = replace_data_with_inputs(
+        read_net_param("caffe_models/posenet_original/train_posenet.prototxt"))
+    inp = net_param.layer[0]
+    del inp.top[1:]
+    del inp.input_param.shape[1:]
+    label = {"label"}
+    keep = []
+    for lp in net_param.layer:
+        if set(lp.bottom) & label or lp.type.endswith("Loss"):
+            label |= set(lp.top)
+            continue
+        keep.append(lp)
+    del net_param.layer[:]
+    net_param.layer.extend(keep)
+    return net_param
+
+
+@pytest.mark.slow
+def test_posenet_released_v1_net_matches_onnxruntime():
+    net = Net(_deploy_of_posenet_v1(), phase="TEST", seed=2).eval()
+    assert net.outputs == [f"cls{i}_fc_{k}" for i in (1, 2, 3) for k in ("wpqr", "xyz")]
+    sess = _session(build_model(net))
+    x = np.random.default_rng(5).normal(0.0, 60.0, (4, 3, 224, 224)).astype(np.float32)
+    assert _max_rel(net, sess, {"data": x}) <= TOL
+    assert _max_rel(net, sess, {"data": x[:1]}) <= TOL
