@@ -3,6 +3,8 @@ snapshots, restore errors, NaN losses and requested actions."""
 from __future__ import annotations
 
 import math
+import os
+import time
 from pathlib import Path
 
 import h5py
@@ -14,7 +16,6 @@ from posenet_euler import get_solver, log
 from posenet_euler.caffe import read_solverstate, read_solver_param
 from posenet_euler.errors import SolverError
 from posenet_euler.solver import SOLVERS, SolverAction, learning_rate
-from posenet_euler.solver.signals import SignalHandler
 
 from case_utils import write_hdf5_sources
 
@@ -293,16 +294,44 @@ def test_requested_stop_snapshots_after_train(tmp_path, quiet_one_thread):
     assert "Optimization stopped early." in quiet_one_thread.getvalue()
 
 
+_SIGNAL_CHILD = r"""
+import os, signal, sys
+from posenet_euler.solver.signals import SignalHandler
+with SignalHandler("stop", "snapshot") as h:
+    seen = [h.requested_action().value]
+    print("ready", flush=True)
+    for line in sys.stdin:              # the parent signals this process, then writes a line
+        seen.append(h.requested_action().value)
+        seen.append(h.requested_action().value)
+        if len(seen) == 5:
+            break
+print(" ".join(seen), flush=True)
+"""
+
+
 def test_signal_handler_maps_signals_to_actions():
-    import os
+    """SIGHUP snapshots, SIGTERM stops, each pending action is returned once.  The signals go to
+    a child process: a signal sent to the test process itself reaches whatever Python code runs
+    there next (hypothesis' gc callback printed a KeyboardInterrupt traceback at the end of
+    `make test`)."""
     import signal
-    with SignalHandler("stop", "snapshot") as h:
-        assert h.requested_action() is SolverAction.NONE
-        os.kill(os.getpid(), signal.SIGHUP)
-        assert h.requested_action() is SolverAction.SNAPSHOT
-        assert h.requested_action() is SolverAction.NONE
-        os.kill(os.getpid(), signal.SIGTERM)
-        assert h.requested_action() is SolverAction.STOP
+    import subprocess
+    import sys
+    p = subprocess.Popen([sys.executable, "-c", _SIGNAL_CHILD], stdin=subprocess.PIPE,
+                         stdout=subprocess.PIPE, text=True,
+                         env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])})
+    try:
+        assert p.stdout.readline().strip() == "ready"
+        for signum in (signal.SIGHUP, signal.SIGTERM):
+            p.send_signal(signum)
+            time.sleep(0.2)
+            p.stdin.write("next\n")
+            p.stdin.flush()
+        out, _ = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert out.split() == ["none", "snapshot", "none", "stop", "none"]
 
 
 @pytest.mark.parametrize("text, match", [
