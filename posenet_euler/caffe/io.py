@@ -23,7 +23,8 @@ from posenet_euler.caffe.blobs import (
     array_to_blob, blob_shape, blob_to_array, has_unknown_fields,
 )
 from posenet_euler.caffe.upgrade import upgrade_net, upgrade_solver
-from posenet_euler.errors import ModelFileError, PrototxtError
+from posenet_euler.caffe.finite import check_net_finite, check_solver_finite
+from posenet_euler.errors import ModelFileError, NetError, PrototxtError, SolverError
 from posenet_euler.files import atomic_write
 from posenet_euler.inputs import MiB, PROTO_LIMIT, check_input, read_input
 
@@ -95,7 +96,9 @@ def read_prototxt(path_or_text, message_cls=caffe_pb2.NetParameter, source_name=
         name = source_name or "<text>"
     msg = message_cls()
     try:
-        text_format.Merge(text, msg)
+        # Parse, not Merge: Caffe's TextFormat::Parse refuses a singular field given twice
+        # ("num_output: 4 num_output: 5"), which Merge would take as the last one.
+        text_format.Parse(text, msg)
     except text_format.ParseError as exc:
         raise PrototxtError(name, exc.GetLine(), exc.GetColumn(), _parse_message(exc)) from None
     return msg
@@ -128,8 +131,10 @@ def read_net_param(path_or_text_or_message, source_name=None) -> caffe_pb2.NetPa
         if source_name is None and isinstance(src, (str, os.PathLike)) and os.path.isfile(src):
             source_name = os.fspath(src)
     # Errors of the upgrade name their source like the parser's: the file, or <text>.
-    return upgrade_net(net, source_name or ("<message>" if isinstance(src, caffe_pb2.NetParameter)
-                                            else "<text>"))
+    where = source_name or ("<message>" if isinstance(src, caffe_pb2.NetParameter) else "<text>")
+    net = upgrade_net(net, where)
+    check_net_finite(net, where, NetError)
+    return net
 
 
 def read_solver_param(path_or_text, source_name=None) -> caffe_pb2.SolverParameter:
@@ -138,7 +143,9 @@ def read_solver_param(path_or_text, source_name=None) -> caffe_pb2.SolverParamet
     if source_name is None and isinstance(path_or_text, (str, os.PathLike)) \
             and os.path.isfile(path_or_text):
         source_name = os.fspath(path_or_text)
-    return upgrade_solver(solver, source_name or "<text>")
+    solver = upgrade_solver(solver, source_name or "<text>")
+    check_solver_finite(solver, source_name or "<text>", SolverError)
+    return solver
 
 
 # -- caffemodel ------------------------------------------------------------------------------

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from ..caffe import caffe_pb2
 from ..caffe.io import read_net_param, read_solver_param
+from ..caffe.finite import check_solver_finite
 from ..caffe.upgrade import upgrade_solver
 from ..errors import SolverError
 from ..files import resolve_near
@@ -25,6 +26,7 @@ def read_param(solver, source=None):
         param.CopyFrom(solver)
         if param.HasField("solver_type"):
             upgrade_solver(param, source or "<SolverParameter>")
+        check_solver_finite(param, source or "<SolverParameter>", SolverError)
         return param, (str(source) if source else None)
     if isinstance(solver, (str, os.PathLike)) and os.path.isfile(solver):
         return read_solver_param(solver), str(solver)

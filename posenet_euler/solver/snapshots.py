@@ -48,6 +48,7 @@ class SnapshotMixin:
                                         ".caffemodel.h5" if h5 else ".caffemodel")
         path = _snap.snapshot_filename(self.prefix, self.iter,
                                        ".solverstate.h5" if h5 else ".solverstate")
+        self.check_params_finite()      # a snapshot never holds NaN or infinite weights
         rng = _snap.capture_rng([self.net, *self.test_nets])
         info = {"iter": self.iter, "forwards": list(self._forwards), "rng": rng}
         if self.dist is not None:
