@@ -22,7 +22,7 @@ from . import log
 from .caffe import caffe_pb2
 from .caffe.io import array_to_blob, read_caffemodel, read_net_param, write_caffemodel
 from .errors import ModelFileError, NetError
-from .layers.base import BuildContext, Layer, layer_class
+from .layers.base import BuildContext, Layer, layer_class, load_prototxt_blobs
 from .net_views import (AUTO_TOP, PHASES, BlobView, CaffeTensor,  # noqa: F401  (re-exported)
                         phase_in_weights, phase_name)
 
@@ -186,6 +186,7 @@ class Net(nn.Module):
                     raise NetError(f"layer '{lp.name}' (type {lp.type}){where}: top blob '{t}' is "
                                    f"produced by multiple sources")
             layer = cls(lp, bottom_shapes, self.ctx)
+            load_prototxt_blobs(layer, lp)
             for t, s in zip(lp.top, layer.top_shapes):
                 if t == AUTO_TOP:
                     self.blob_names.append(t)

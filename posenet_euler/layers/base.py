@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -171,3 +172,36 @@ class Layer(nn.Module):
 
     def extra_repr(self) -> str:
         return f"name={self.name!r}, type={self.TYPE}"
+
+
+def load_prototxt_blobs(layer: "Layer", lp) -> None:
+    """The ``blobs { }`` of a LayerParameter (field 7) become the layer's initial parameters, as
+    Caffe's ``Layer`` constructor copies them in (``blobs_[i]->FromProto``) and its LayerSetUp
+    then skips the fillers ("Skipping parameter initialization").  Beyond Caffe, which CHECKs
+    some shapes and takes others: the count and each shape must be the layer's own (a 4-D
+    legacy shape padded with 1s counts as equal), and every value finite; one line naming the
+    layer and the blob otherwise."""
+    if not len(lp.blobs):
+        return
+    from ..caffe.blobs import blob_to_array
+    from ..errors import ModelFileError
+    if len(lp.blobs) != len(layer.blobs):
+        raise layer.error(f"the prototxt gives {len(lp.blobs)} blobs {{ }} but the layer has "
+                          f"{len(layer.blobs)} parameter blobs")
+    staged = []
+    for j, (blob, p) in enumerate(zip(lp.blobs, layer.blobs)):
+        try:
+            a = blob_to_array(blob, name=f"blobs {{ }} {j}")
+        except ModelFileError as exc:
+            raise layer.error(str(exc)) from None
+        want, got = tuple(p.shape), tuple(a.shape)
+        pad = lambda s: (1,) * (4 - len(s)) + s if len(s) <= 4 else s   # noqa: E731
+        if got != want and pad(got) != pad(want):
+            raise layer.error(f"blobs {{ }} {j} has shape {got}, the layer's parameter {j} is "
+                              f"{want}")
+        if not bool(np.isfinite(a).all()):
+            raise layer.error(f"blobs {{ }} {j} holds NaN or infinite values")
+        staged.append((p, a.reshape(want)))
+    with torch.no_grad():
+        for p, a in staged:
+            p.copy_(torch.from_numpy(a))
