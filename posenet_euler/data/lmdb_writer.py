@@ -34,6 +34,7 @@ from ..caffe import caffe_pb2
 from ..pose.conventions import EulerConvention, for_dataset
 from ..errors import ConfigError, DataError
 from ..pose.report import format_report, plot_histograms, pose_report
+from .scene_checks import add_to_reports
 from . import labels as _labels
 from ..files import atomic_write, clean_stale_folders, replace_folder, temp_folder
 from .lmdb_check import build_error, looks_like_build, refuse_if_in_use
@@ -287,6 +288,7 @@ def pose_reports(scene: Scene, conv: EulerConvention) -> tuple[dict, dict]:
         reports[split] = pose_report(R, conv, sequences=seqs[split])
         for line in format_report(reports[split], title=f"{scene.name} {split}"):
             log.info(line)
+    add_to_reports(scene, reports)
     return reports, angles
 
 

@@ -179,6 +179,7 @@ def read_pose_matrix(path: Path) -> np.ndarray:
         if not all(math.isfinite(v) for v in vals):
             raise DataError(f"{path}:{lineno}: non-finite value (NaN or inf) in the pose matrix: "
                             f"'{line.strip()}'")
+        _check_float32(vals, f"{path}:{lineno}", line)
         rows.append(vals)
         lines.append(lineno)
     if len(rows) != 4:
@@ -311,6 +312,11 @@ def posenet_pose_lines(text: str, path) -> Iterator[PoseLine]:
     (count, numbers, finite); the caller checks the quaternion as its dataset needs."""
     for lineno, line in enumerate(text.splitlines(), 1):
         s = line.strip()
+        if lineno <= 3 and _is_pose_line(s):
+            raise DataError(f"{path}:{lineno}: a pose line where PoseNet's format has its 3 "
+                            f"header lines (they are skipped, so this frame would be lost); put "
+                            f"the 3 header lines back, e.g. 'Visual Landmark Dataset V1', "
+                            f"'ImageFile, Camera Position [X Y Z W P Q R]' and an empty line")
         if lineno <= 3 or not s:        # the 3 header lines, skipped as PoseNet's script does
             continue
         toks = s.split()
@@ -324,7 +330,31 @@ def posenet_pose_lines(text: str, path) -> Iterator[PoseLine]:
             raise DataError(f"{where}: not a number in '{s}'") from None
         if not all(math.isfinite(v) for v in vals):
             raise DataError(f"{where}: non-finite value (NaN or inf) in the pose: '{s}'")
+        _check_float32(vals, where, s)
         yield PoseLine(lineno, where, toks, np.array(vals[:3]), np.array(vals[3:], dtype=np.float64))
+
+
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+def _check_float32(vals, where: str, line: str) -> None:
+    """Labels are float32 (Caffe's Datum.float_data): a value past 3.4e38 would be stored as inf
+    (1e39), and one that large overflows the quaternion's norm (1e300 1e300 0 0)."""
+    big = [v for v in vals if abs(v) > _F32_MAX]
+    if big:
+        raise DataError(f"{where}: {big[0]:g} is beyond what a float32 label holds "
+                        f"(|x| <= {_F32_MAX:.7g}): '{line.strip()}'")
+
+
+def _is_pose_line(s: str) -> bool:
+    toks = s.split()
+    if len(toks) != 8:
+        return False
+    try:
+        [float(t) for t in toks[1:]]
+    except ValueError:
+        return False
+    return True
 
 
 # -- rotations ----------------------------------------------------------------------------------

@@ -57,6 +57,8 @@ def scene_poses(scene_name, data=None, *, euler_seq: str = "ZYX", rotation: str 
         angles[split] = conv.label_from_matrix(R)
         reports[split] = pose_report(R, conv, gimbal_deg=gimbal_deg, sequences=seqs[split])
         out.lines += format_report(reports[split], title=f"{scene.name} {split}")
+    from ..data.scene_checks import add_to_reports
+    out.lines += [f"warning: {w}" for w in add_to_reports(scene, reports, say=None)]
     png = Path(png) if png else default_png(scene, conv)
     plot_histograms(angles, png, conv, title=f"{scene.name}: {conv.describe()}")
     out.written.append(png)
