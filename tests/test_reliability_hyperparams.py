@@ -106,3 +106,37 @@ def test_a_singular_field_given_twice_is_refused(case):
     line = error_line(r)
     assert f"{NET}:8:51:" in line and 'should not have multiple "num_output" fields' in line, line
     assert tree_hashes(case) == before
+
+
+_IP = ('layer { name: "in" type: "Input" top: "x" input_param { shape { dim: 1 dim: 3 } } }\n'
+       'layer { name: "fc" type: "InnerProduct" bottom: "x" top: "y" '
+       'inner_product_param { num_output: 2 weight_filler { type: "gaussian" } } BLOBS }')
+_W = "blobs { shape { dim: 2 dim: 3 } data: [1, 2, 3, 4, 5, 6] }"
+_B = "blobs { shape { dim: 2 } data: [7, 8] }"
+
+
+def test_prototxt_blobs_are_the_initial_parameters():
+    import numpy as np
+    from posenet_euler import Net
+    net = Net(_IP.replace("BLOBS", _W + " " + _B), phase="TEST")
+    y = net.forward(x=torch.ones(1, 3))["y"]
+    assert y.detach().numpy().tolist() == [[13.0, 23.0]]     # [1+2+3+7, 4+5+6+8]
+    legacy = "blobs { num: 1 channels: 1 height: 2 width: 3 data: [1, 2, 3, 4, 5, 6] }"
+    net = Net(_IP.replace("BLOBS", legacy + " " + _B), phase="TEST")
+    assert np.array_equal(net.params["fc"][0].detach().numpy(), [[1, 2, 3], [4, 5, 6]])
+
+
+@pytest.mark.parametrize("blobs, words", [
+    ("blobs { shape { dim: 3 dim: 2 } data: [1, 2, 3, 4, 5, 6] } " + _B,
+     "blobs { } 0 has shape (3, 2), the layer's parameter 0 is (2, 3)"),
+    (_W, "the prototxt gives 1 blobs { } but the layer has 2 parameter blobs"),
+    ("blobs { shape { dim: 2 dim: 3 } data: [1, 2] } " + _B,
+     "blobs { } 0: shape (2, 3) holds 6 values but data has 2"),
+    (_W + " blobs { shape { dim: 2 } data: [7, nan] }", "blobs { } 1 holds NaN or infinite values"),
+])
+def test_prototxt_blobs_that_do_not_fit_name_the_layer(blobs, words):
+    from posenet_euler import Net
+    from posenet_euler.errors import NetError
+    with pytest.raises(NetError) as exc:
+        Net(_IP.replace("BLOBS", blobs), phase="TEST")
+    assert str(exc.value) == f"layer 'fc' (type InnerProduct): {words}"
