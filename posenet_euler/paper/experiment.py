@@ -144,6 +144,10 @@ def prepare(scene: str, model: str, *, runs="runs", data="data", tag: str | None
     folder = Path(runs) / scene / (model + (f"-{tag}" if tag else ""))
     if resume and not (folder / "run.json").is_file():
         raise ConfigError(f"{folder}: no run to resume (no run.json); start it without --resume")
+    if resume:          # checked before anything in the folder moves
+        run = _resumed(folder, scene, spec, iterations, orientation_weight)
+        set_aside(folder, resume=True)
+        return run
     set_aside(folder, resume=resume)
     (folder / "snapshots").mkdir(parents=True, exist_ok=True)
     net = read_net_param(spec.train_val)
@@ -174,8 +178,6 @@ def prepare(scene: str, model: str, *, runs="runs", data="data", tag: str | None
         solver.test_iter.append(max(1, math.ceil(n_test / test_batch[0])))
     atomic_write(folder / "solver.prototxt", text_format.MessageToString(solver))
     run = Run(scene, spec, folder, db, solver.max_iter)
-    if resume:
-        return run
     source = Manifest.read(db).extra.get("source")
     info = {"scene": scene, "model": model, "data": data_kind(source) if source else "real",
             "lmdb": str(db), "label_layout": spec.layout, "resize": spec.resize,
@@ -187,6 +189,31 @@ def prepare(scene: str, model: str, *, runs="runs", data="data", tag: str | None
             "command": " ".join(sys.argv), "created": _dt.datetime.now().isoformat(timespec="seconds")}
     atomic_write(folder / "run.json", json.dumps(info, indent=2) + "\n")
     return run
+
+
+def _resumed(folder: Path, scene: str, spec, iterations: int | None,
+             orientation_weight: float | None) -> Run:
+    """The run to resume, from its own resolved ``solver.prototxt`` and ``train_val.prototxt``
+    (not rebuilt from caffe_models/ and the flags), so every setting it started with persists:
+    ``--beta 7777`` stays loss_weight 7777, whatever the resume command says.  ``--iterations``
+    may move max_iter (to train on); a ``--beta`` other than the run's is refused."""
+    try:
+        info = json.loads((folder / "run.json").read_text())
+        solver = read_solver_param(folder / "solver.prototxt")
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{folder}: cannot read the run being resumed ({exc})") from None
+    if not (folder / "train_val.prototxt").is_file():
+        raise ConfigError(f"{folder / 'train_val.prototxt'}: missing; the run cannot be resumed "
+                          f"with its own net (start it again without --resume)")
+    started = info.get("orientation_weight")
+    if orientation_weight is not None and orientation_weight != started:
+        raise ConfigError(f"{folder}: the run was started with --beta {started}; a resume "
+                          f"continues with the run's own net and solver: leave --beta out (or "
+                          f"start a new run with --tag)")
+    if iterations is not None and int(iterations) != solver.max_iter:
+        solver.max_iter = int(iterations)
+        atomic_write(folder / "solver.prototxt", text_format.MessageToString(solver))
+    return Run(scene, spec, folder, Path(info.get("lmdb") or ""), solver.max_iter)
 
 
 def train(run: Run, weights: str | None = None, gpu: str | None = None, fastpath=None,
