@@ -103,15 +103,29 @@ def read_solver(solver, *, weights=None, snapshot=None, iterations=None, level: 
     return param, source
 
 
-def device_flag(gpu, param) -> str | None:
-    """Caffe: with no --gpu, solver_mode GPU (Caffe's default) picks device_id."""
+def device_flag(gpu, param, cpu: bool = False, source=None) -> str | None:
+    """The ``--gpu`` that ``caffe train`` would use.  Caffe (tools/caffe.cpp): with no --gpu, a
+    solver that sets ``solver_mode: GPU`` trains on its ``device_id`` (0 when unset), and a
+    machine without that GPU is a fatal error.  Here the same, one line, unless ``cpu`` (the
+    user's explicit ``--cpu-procs``) says CPU; a solver that leaves solver_mode unset (Caffe's
+    default, GPU) uses its device when CUDA has it and the CPU otherwise, as before."""
     import torch
-    if (gpu is None or gpu == "") and param.solver_mode == param.GPU and torch.cuda.is_available():
-        return str(param.device_id)
+    if gpu not in (None, "") or cpu or param.solver_mode != param.GPU:
+        return gpu
+    count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    if param.device_id < count:
+        return str(param.device_id) if count else gpu
+    if param.HasField("solver_mode") or param.HasField("device_id"):
+        have = (f"only {count} CUDA device(s) are visible" if count
+                else "CUDA is not available on this machine")
+        where = f"{source}: " if source else ""
+        raise ConfigError(f"{where}solver_mode: GPU, device_id: {param.device_id}, but {have} "
+                          f"(Caffe refuses it too); give --cpu-procs 1 to train on the CPU, or "
+                          f"--gpu with a visible device")
     return gpu
 
 
-def processes(gpu, cpu_procs, param) -> tuple[int, str]:
+def processes(gpu, cpu_procs, param, source=None) -> tuple[int, str]:
     """How many processes a top-level run starts (1: this one trains alone) and on what."""
     import torch
     from .devices import parse_gpus
@@ -121,7 +135,7 @@ def processes(gpu, cpu_procs, param) -> tuple[int, str]:
         if gpu not in (None, ""):
             raise UsageError("--cpu-procs trains on the CPU; give either it or --gpu")
         return cpu_procs, "CPU, gloo"
-    gpus = parse_gpus(device_flag(gpu, param))
+    gpus = parse_gpus(device_flag(gpu, param, cpu_procs is not None, source))
     if len(gpus) <= 1:
         return 1, ""
     if not torch.cuda.is_available():
@@ -192,7 +206,7 @@ def train(solver, *, weights=None, snapshot=None, gpu=None, cpu_procs=None, iter
     env = distributed.env_from_os()
     group = None
     if env is None:
-        nprocs, what = processes(gpu, cpu_procs, param)
+        nprocs, what = processes(gpu, cpu_procs, param, source)
         if nprocs > 1:
             if not isinstance(solver, (str, os.PathLike)):
                 raise ConfigError("multi-process training starts its processes from a solver "
@@ -210,7 +224,7 @@ def train(solver, *, weights=None, snapshot=None, gpu=None, cpu_procs=None, iter
             last = latest_snapshot(prefix)
             done = int(re.search(r"_iter_(\d+)\.", last).group(1)) if last else 0
             return TrainResult(done, int(param.max_iter), done < param.max_iter, last, prefix)
-        device = select_device(device_flag(gpu, param))
+        device = select_device(device_flag(gpu, param, cpu_procs is not None, source))
     else:
         device = distributed.worker_device(env, parse_gpus(gpu), cpu_procs is not None,
                                            param.solver_mode == param.GPU)

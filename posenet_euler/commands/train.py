@@ -34,11 +34,14 @@ def register(sub):
     _flag(p, "snapshot", help="a .solverstate (or .solverstate.h5) to resume training from")
     _flag(p, "gpu", help="GPU device id ('0'); several ids ('0,1') or 'all' train with one process "
                          "per GPU (the effective batch is #GPUs x batch_size). Default: the "
-                         "solver's solver_mode/device_id when CUDA is available, else the CPU; "
+                         "solver's solver_mode/device_id when CUDA is available, else the CPU (a "
+                         "solver that sets solver_mode: GPU or device_id refuses a machine "
+                         "without that GPU, as Caffe does; --cpu-procs 1 trains on the CPU); "
                          "under torchrun, GPU LOCAL_RANK")
     p.add_argument("--cpu-procs", "--cpu_procs", "-cpu_procs", dest="cpu_procs", type=int,
                    metavar="N", help="train with N processes on the CPU (torch.distributed over "
-                                     "gloo; the effective batch is N x batch_size)")
+                                     "gloo; the effective batch is N x batch_size); 1: this "
+                                     "process, on the CPU whatever the solver's solver_mode")
     _flag(p, "iterations", type=int, help="override the solver's max_iter")
     _flag(p, "sigint_effect", default="stop", choices=SIGNAL_EFFECTS,
           help="action on SIGINT (and SIGTERM): stop (after the snapshot that "

@@ -165,6 +165,10 @@ def prepare(scene: str, model: str, *, runs="runs", data="data", tag: str | None
     solver.ClearField("net_param")
     solver.net = str(folder / "train_val.prototxt")
     solver.snapshot_prefix = str(folder / "snapshots" / spec.name)
+    # The run's device is its --gpu flag (none: the CPU, or CUDA's device 0 where there is
+    # one), not the shipped solver's solver_mode: GPU, which refuses a CPU-only machine.
+    solver.ClearField("solver_mode")
+    solver.ClearField("device_id")
     if iterations is not None:
         solver.max_iter = int(iterations)
     if seed is not None:

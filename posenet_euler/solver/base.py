@@ -70,7 +70,8 @@ class Solver(SnapshotMixin, RanksMixin):
         # at iteration 1560). Values below 1.2e-38 change no result this project measures.
         torch.set_flush_denormal(True)
         self.prefix = _nets.snapshot_prefix(param, source)
-        if param.snapshot > 0 and self.is_root:
+        # Before iteration 0: the after-train snapshot needs the folder as much as snapshot: N.
+        if (param.snapshot > 0 or param.snapshot_after_train) and self.is_root:
             _nets.check_prefix_writable(self.prefix, source)
         seed = int(param.random_seed)
         if seed < 0:
