@@ -22,6 +22,7 @@ from . import log
 from .caffe import caffe_pb2
 from .caffe.io import array_to_blob, read_caffemodel, read_net_param, write_caffemodel
 from .errors import ModelFileError, NetError
+from .memory import NetMemory
 from .layers.base import BuildContext, Layer, layer_class, load_prototxt_blobs
 from .net_views import (AUTO_TOP, PHASES, BlobView, CaffeTensor,  # noqa: F401  (re-exported)
                         phase_in_weights, phase_name)
@@ -130,12 +131,20 @@ class Net(nn.Module):
         self.source = source
         gen = torch.Generator().manual_seed(int(seed))
         self.ctx = BuildContext(phase=self.phase, source=source, root=Path(root or Path.cwd()),
-                                generator=gen, seed=int(seed), rank=rank, world_size=world_size)
+                                generator=gen, seed=int(seed), rank=rank, world_size=world_size,
+                                memory=NetMemory())
         self.net_param = net_param
         kept = filter_layers(net_param, state)
         if not kept:
             raise NetError(_empty_net_message(net_param, state, source))
-        self._build(kept)
+        try:
+            self._build(kept)
+        except (NetError, RuntimeError, NotImplementedError):
+            if self.ctx.memory.over:      # a layer that cannot set up on meta tensors
+                raise NetError(self.ctx.memory.message(source)) from None
+            raise
+        if self.ctx.memory.over:
+            raise NetError(self.ctx.memory.message(source))
         self.blobs = OrderedDict()
         self.loss: torch.Tensor | None = None
         if weights:
@@ -193,6 +202,7 @@ class Net(nn.Module):
                     continue
                 if t not in shapes:
                     self.blob_names.append(t)
+                    self.ctx.memory.charge(lp.name, int(np.prod(s, dtype=np.int64)))
                 shapes[t] = s
                 available[t] = None
             self._set_param_specs(layer, lp, shared)

@@ -33,6 +33,7 @@ from .. import log
 from ..caffe import caffe_pb2
 from ..pose.conventions import EulerConvention, for_dataset
 from ..errors import ConfigError, DataError
+from ..image_size import check_image_pixels
 from ..pose.report import format_report, plot_histograms, pose_report
 from .scene_checks import add_to_reports
 from . import labels as _labels
@@ -94,6 +95,8 @@ class BuildOptions:
                 raise ConfigError(f"--encoded '{self.encoded}': use png or jpg")
         if self.workers is None:
             self.workers = os.cpu_count() or 1
+        if not 0 <= int(self.seed) < 2 ** 63:
+            raise ConfigError(f"--seed {self.seed}: the shuffle seed is 0 to 2**63 - 1")
         return self
 
     def convention(self, kind: str) -> EulerConvention:
@@ -110,6 +113,7 @@ def _process_chunk(task):
     items, resize, encoded, want_sum = task
     out, shapes, total = [[] for _ in (items[0][1] if items else ())], [], None
     for path, labels in items:
+        check_image_pixels(path, DataError)
         img = cv2.imread(path, cv2.IMREAD_COLOR)
         if img is None:
             raise DataError(f"{path}: cannot read image (missing, truncated or not an image)")

@@ -26,6 +26,15 @@ DEFAULT_RESIZE = (455, 256)        # (width, height), PoseNet's cv2.resize(X, (4
 
 # -- sizes ------------------------------------------------------------------------------------
 
+def _check_resize_size(text, w: int, h: int) -> None:
+    """The resized image is decoded into memory like any image: at most 16,384 a side (OpenCV's
+    resize takes at most 32,767) and 2**28 pixels (image_size.MAX_IMAGE_PIXELS)."""
+    from ..image_size import MAX_IMAGE_PIXELS
+    if max(w, h) > 16384 or w * h > MAX_IMAGE_PIXELS:
+        raise ConfigError(f"--resize '{text}': at most 16384 pixels a side and {MAX_IMAGE_PIXELS:,} "
+                          f"pixels in all (455x256 is PoseNet's)")
+
+
 def parse_resize(text) -> tuple | int | None:
     """'455x256' → (455, 256) (width, height); '256' → 256 (shorter side); 'none' or '0' → None."""
     if text is None or isinstance(text, (tuple, int)):
@@ -39,10 +48,12 @@ def parse_resize(text) -> tuple | int | None:
         if "x" in s:
             w, h = (int(v) for v in s.split("x", 1))
             if w > 0 and h > 0:
+                _check_resize_size(text, w, h)
                 return (w, h)
         else:
             v = int(s)
             if v > 0:
+                _check_resize_size(text, v, v)
                 return v
     except ValueError:
         pass

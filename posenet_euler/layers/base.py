@@ -19,6 +19,7 @@ from ..errors import NetError
 from ..files import resolve_near
 
 Shape = tuple[int, ...]
+MAX_BLOB_AXES = 32          # Caffe's blob.hpp kMaxBlobAxes: Blob::Reshape CHECKs it
 
 _REGISTRY: dict[str, type["Layer"]] = {}
 
@@ -79,6 +80,7 @@ class BuildContext:
     seed: int = 0
     rank: int = 0                            # data sharding for multi-process training
     world_size: int = 1
+    memory: object = None                    # memory.NetMemory: what the build has charged
 
     def resolve(self, path: str) -> Path:
         """Caffe resolves data paths against the working directory; then the net's root, then the
@@ -144,6 +146,9 @@ class Layer(nn.Module):
     def _check_size(self, shape: Shape, what: str) -> None:
         """Caffe's Blob::Reshape checks: no negative axis, at most INT_MAX elements (a typo'd size
         must not make torch allocate gigabytes)."""
+        if len(shape) > MAX_BLOB_AXES:
+            raise self.error(f"{what} would have {len(shape)} axes, more than Caffe's "
+                             f"kMaxBlobAxes ({MAX_BLOB_AXES})")
         if any(d < 0 for d in shape):
             raise self.error(f"{what} would have a negative dimension: shape {shape}")
         count = 1
@@ -157,9 +162,18 @@ class Layer(nn.Module):
         from .fillers import fill
         shape = tuple(int(s) for s in shape)
         self._check_size(shape, f"parameter blob {len(self.blobs)}")
-        t = torch.zeros(shape, dtype=torch.float32)
-        if filler is not None:
-            fill(t, filler, self.ctx.generator, self)
+        count = 1
+        for d in shape:
+            count *= d
+        budget = self.ctx.memory
+        if budget is not None and not budget.charge(self.name, count):
+            # Over the machine's memory: no storage, so the build can add up the rest and the
+            # net is refused (memory.py) instead of allocated.
+            t = torch.empty(shape, dtype=torch.float32, device="meta")
+        else:
+            t = torch.zeros(shape, dtype=torch.float32)
+            if filler is not None:
+                fill(t, filler, self.ctx.generator, self)
         p = nn.Parameter(t, requires_grad=requires_grad)
         p.lr_mult = 1.0
         p.decay_mult = 1.0
@@ -181,7 +195,7 @@ def load_prototxt_blobs(layer: "Layer", lp) -> None:
     some shapes and takes others: the count and each shape must be the layer's own (a 4-D
     legacy shape padded with 1s counts as equal), and every value finite; one line naming the
     layer and the blob otherwise."""
-    if not len(lp.blobs):
+    if not len(lp.blobs) or any(p.is_meta for p in layer.blobs):
         return
     from ..caffe.blobs import blob_to_array
     from ..errors import ModelFileError

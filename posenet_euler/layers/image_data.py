@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from ..errors import DataError
+from ..image_size import check_image_pixels
 from ..inputs import check_input, read_input
 from .base import Layer, register
 from .data import layer_transformer
@@ -90,6 +91,7 @@ class ImageDataLayer(Layer):
         if not p.is_absolute() and not p.exists():
             p = self.ctx.resolve(path)
         check_input(p, "image", None, DataError)     # a FIFO would block cv2.imread forever
+        check_image_pixels(p, DataError)
         img = cv2.imread(str(p), cv2.IMREAD_COLOR if self.is_color else cv2.IMREAD_GRAYSCALE)
         if img is None:
             raise DataError(f"layer '{self.name}' (type ImageData): could not load image '{path}'")

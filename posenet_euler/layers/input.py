@@ -23,13 +23,17 @@ class InputLayer(Layer):
             if any(d < 0 for d in s):
                 raise self.error(f"input '{t}' has a negative dimension in shape {s}")
             self._check_size(s, f"input '{t}'")
-        # The last fed value is kept so forward() without arguments reuses it, like pycaffe's blobs.
-        self._last = {t: torch.zeros(s) for t, s in zip(self.param.top, shapes)}
+        # The last fed value is kept so forward() without arguments reuses it, like pycaffe's blobs;
+        # zeros until then, made when first asked for (the net's memory check comes first).
+        self._shapes = dict(zip(self.param.top, shapes))
+        self._last = {}
         return shapes
 
     def value(self, top: str, fed, device, dtype=torch.float32) -> torch.Tensor:
         if fed is None:
-            t = self._last[top]
+            t = self._last.get(top)
+            if t is None:
+                t = self._last[top] = torch.zeros(self._shapes[top], dtype=dtype, device=device)
             if t.device != device or t.dtype != dtype:
                 t = self._last[top] = t.to(device=device, dtype=dtype)
             return t

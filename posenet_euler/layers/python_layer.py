@@ -23,6 +23,9 @@ import numpy as np
 import torch
 
 from ..errors import NetError
+from ..inputs import human_size
+from ..memory import machine_memory
+from .base import MAX_BLOB_AXES
 from .base import Layer as TorchLayer
 from .base import register
 
@@ -98,6 +101,20 @@ class Blob:
             raise BlobError(f"Blob.reshape takes integers, got {shape!r}") from None
         if any(d < 0 for d in shape):
             raise BlobError(f"Blob.reshape: negative dimension in {shape}")
+        # Caffe's Blob::Reshape CHECKs: at most kMaxBlobAxes axes and INT_MAX values; beyond
+        # Caffe, the values (data and diff, float32) must fit in this machine's memory.
+        if len(shape) > MAX_BLOB_AXES:
+            raise BlobError(f"Blob.reshape: {len(shape)} axes, more than Caffe's kMaxBlobAxes "
+                            f"({MAX_BLOB_AXES})")
+        count = int(np.prod(shape, dtype=object)) if shape else 1
+        if count > 2 ** 31 - 1:
+            raise BlobError(f"Blob.reshape{shape}: {count} values, more than Caffe's limit of "
+                            f"2**31 - 1")
+        avail, what = machine_memory()
+        if count * 8 > avail and count != self._data.numel():
+            raise BlobError(f"Blob.reshape{shape}: {count} float32 values need "
+                            f"{human_size(count * 8)} with their diff, more than the "
+                            f"{human_size(avail)} this machine has ({what})")
         self._reshape(shape)
 
     def _reshape(self, shape) -> None:

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError, DataError
+from ..image_size import check_image_pixels
 from ..pose.conventions import EulerConvention, for_dataset
 
 
@@ -75,6 +76,7 @@ def predict(images, model, weights, *, lmdb=None, mean=None, resize=None, gpu=No
     out = []
     for path in images:
         check_input(path, "image", None, DataError)     # a FIFO would block cv2.imread
+        check_image_pixels(path, DataError)
         img = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if img is None:
             raise DataError(f"{path}: cannot read this image")

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from ..errors import ConfigError
+from ..image_size import MAX_IMAGE_PIXELS
 from ..files import clean_stale_folders, holds_only, replace_folder, temp_folder
 from .synth_poses import (DEFAULT_FRAMES, HEADING_HALF, PITCH_HALF, REGION_CENTER, REGION_HALF,
                           ROLL_HALF, ROOM_MAX, ROOM_MIN, SCALE, WORLDS, Y_DOWN,
@@ -102,6 +103,12 @@ def render_scene(out_dir, seed: int = 0, train_sequences: int = 4, test_sequence
     W = world_rotation(world)
     if train_sequences < 1 or test_sequences < 0 or width < 1 or height < 1:
         raise ConfigError("synth: need train_sequences >= 1, test_sequences >= 0, a positive size")
+    if max(width, height) > 16384 or width * height > MAX_IMAGE_PIXELS:
+        raise ConfigError(f"synth: {width} x {height} frames: at most 16384 pixels a side and "
+                          f"{MAX_IMAGE_PIXELS:,} in all (the renderer holds a frame in memory; "
+                          f"7-Scenes' frames are 640 x 480)")
+    if seed < 0 or seed >= 2 ** 63:
+        raise ConfigError(f"synth: --seed {seed}: use 0 to 2**63 - 1")
     if out.exists() and not overwrite:
         raise _exists(out)
     seqs = ([("train", i) for i in range(train_sequences)]

@@ -89,6 +89,8 @@ _GREY = np.array([0.2125, 0.7154, 0.0721], np.float32)   # skimage.color.rgb2gra
 def load_image(filename, color: bool = True) -> np.ndarray:
     """An image as float32 in [0, 1]: H x W x 3 RGB, or H x W x 1 (``color=False``)."""
     import cv2
+    from ..image_size import check_image_pixels
+    check_image_pixels(filename, DataError)
     img = cv2.imread(str(filename), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise DataError(f"{filename}: no such image, or not one OpenCV can read")

@@ -132,9 +132,11 @@ def _check_rng(rng, where: str, nets) -> dict:
 
 
 def check_resume(info: dict, resume_path, *, iteration: int, nets, world_size: int,
-                 rank: int) -> dict:
+                 rank: int, max_forwards=None) -> dict:
     """A resume file's content made safe to apply: every value of the right type, size and range
-    (generator states of a device this machine lacks are dropped with a warning)."""
+    (generator states of a device this machine lacks are dropped with a warning).
+    ``max_forwards[i]``: the most batches net i can have read by ``iteration`` (a count past it
+    would have the data layers skip batches for hours: ``forwards: [10**12]``)."""
     where = str(resume_path)
     it = info.get("iter", -1)
     if isinstance(it, bool) or not isinstance(it, int) or it != iteration:
@@ -143,7 +145,8 @@ def check_resume(info: dict, resume_path, *, iteration: int, nets, world_size: i
     if not isinstance(forwards, list):
         raise SolverError(f"{where}: 'forwards' should be a list of batch counts")
     for i, n in enumerate(forwards):
-        _int(n, f"{where}: forwards[{i}]")
+        hi = max_forwards[i] if max_forwards is not None and i < len(max_forwards) else None
+        _int(n, f"{where}: forwards[{i}]", 0, hi)
     if len(forwards) != len(nets):
         log.warning(f"{where} counts batches of {len(forwards)} net(s), this solver has "
                     f"{len(nets)}; the extra ones start at their first batch")

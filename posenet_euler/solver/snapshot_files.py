@@ -145,6 +145,10 @@ def read_resume(path) -> dict | None:
     raw = read_input(path, "resume", 64 * MiB, ModelFileError)
     try:
         data = json.loads(raw.decode("utf-8"))
+    except RecursionError:      # '[[[[...' nested deeper than the interpreter's stack
+        raise ModelFileError(f"{path}: unreadable resume file (nested too deeply); delete it to "
+                             f"resume the way Caffe does (data layers from their first batch)"
+                             ) from None
     except ValueError as exc:
         raise ModelFileError(f"{path}: unreadable resume file ({exc}); delete it to resume the way "
                              f"Caffe does (data layers from their first batch)") from None

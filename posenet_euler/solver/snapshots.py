@@ -95,9 +95,15 @@ class SnapshotMixin:
         nets = [self.net, *self.test_nets]
         info = _snap.read_resume(_snap.resume_path(state_file))
         if info is not None:
+            # At most iter_size forwards per iteration (and one more at the end of a solve);
+            # a test net at most one test (test_iter batches) per iteration, plus the last.
+            it, p = int(state.iter), self.param
+            most = [(it + 1) * max(1, p.iter_size) + 1] + [
+                (it + 2) * (p.test_iter[k] if k < len(p.test_iter) else 1)
+                for k in range(len(self.test_nets))]
             info = _checks.check_resume(info, _snap.resume_path(state_file),
-                                        iteration=int(state.iter), nets=nets,
-                                        world_size=self.world_size, rank=self.rank)
+                                        iteration=it, nets=nets, world_size=self.world_size,
+                                        rank=self.rank, max_forwards=most)
         if state.learned_net:
             model = _snap.resolve_near(state.learned_net, state_file, "learned_net")
             self.net.copy_from(model)
