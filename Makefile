@@ -47,8 +47,8 @@ SWEEP_W2        ?= 0.3,1,3
 PAPER_SCENES    := KingsCollege chess fire heads office pumpkin redkitchen stairs
 
 STAMP := $(VENV)/.installed
-GPUFLAG = $(if $(GPU),--gpu $(GPU))
-ITERFLAG = $(if $(ITERS),--iterations $(ITERS))
+GPUFLAG = $(if $(GPU),--gpu "$(GPU)")
+ITERFLAG = $(if $(ITERS),--iterations "$(ITERS)")
 
 .PHONY: help install test test-fast demo synth lmdb train reproduce table1 sweep bench clean \
         baselines table1-proxy
@@ -72,48 +72,48 @@ test-fast: $(STAMP)
 	$(PY) -m pytest -n $(JOBS) -q -m "not slow"
 
 $(DATA)/7scenes/synthetic/TrainSplit.txt: | $(STAMP)
-	$(CLI) synth --out $(DATA)/7scenes/synthetic
+	$(CLI) synth --out "$(DATA)/7scenes/synthetic"
 
 synth: $(DATA)/7scenes/synthetic/TrainSplit.txt
 
 demo: $(STAMP) synth
-	$(CLI) demo --data $(DATA) --runs $(RUNS) --beta $(BETA_synthetic) $(GPUFLAG) $(ITERFLAG)
+	$(CLI) demo --data "$(DATA)" --runs "$(RUNS)" --beta "$(BETA_synthetic)" $(GPUFLAG) $(ITERFLAG)
 
 lmdb: $(STAMP) $(if $(filter synthetic,$(SCENE)),synth)
-	$(CLI) lmdb $(SCENE) --data $(DATA) --layout euler,quaternion
+	$(CLI) lmdb "$(SCENE)" --data "$(DATA)" --layout euler,quaternion
 
 train: $(STAMP) $(if $(filter synthetic,$(SCENE)),synth)
-	$(CLI) run $(SCENE) --model $(MODEL) --data $(DATA) --runs $(RUNS) $(GPUFLAG) $(ITERFLAG) \
-	    $(if $(WEIGHTS),--weights $(WEIGHTS)) $(if $(RESUME),--resume) \
-	    $(if $(findstring quaternion,$(MODEL)),--beta $(BETA))
+	$(CLI) run "$(SCENE)" --model "$(MODEL)" --data "$(DATA)" --runs "$(RUNS)" $(GPUFLAG) $(ITERFLAG) \
+	    $(if $(WEIGHTS),--weights "$(WEIGHTS)") $(if $(RESUME),--resume) \
+	    $(if $(findstring quaternion,$(MODEL)),--beta "$(BETA)")
 
 # Both label layouts' LMDBs from one decode of each image (kept when already built), then both nets.
 reproduce: $(STAMP) $(if $(filter synthetic,$(SCENE)),synth)
-	$(CLI) lmdb $(SCENE) --data $(DATA) --layout euler,quaternion --missing
-	$(MAKE) train SCENE=$(SCENE) MODEL=posenet_euler
-	$(MAKE) train SCENE=$(SCENE) MODEL=posenet_quaternion
-	$(CLI) baseline $(SCENE) --data $(DATA) --runs $(RUNS)
+	$(CLI) lmdb "$(SCENE)" --data "$(DATA)" --layout euler,quaternion --missing
+	$(MAKE) train SCENE="$(SCENE)" MODEL=posenet_euler
+	$(MAKE) train SCENE="$(SCENE)" MODEL=posenet_quaternion
+	$(CLI) baseline "$(SCENE)" --data "$(DATA)" --runs "$(RUNS)"
 
 # Prints only. With REPRODUCE=1, every paper scene whose data is present and whose runs lack a
 # summary is reproduced first (30000 iterations per net unless ITERS says otherwise).
 table1: $(STAMP)
 	@$(if $(REPRODUCE),for s in $(PAPER_SCENES); do \
-	  if [ -d $(DATA)/7scenes/$$s ] || [ -d $(DATA)/cambridge/$$s ]; then \
-	    [ -f $(RUNS)/$$s/posenet_euler/summary.json ] && [ -f $(RUNS)/$$s/posenet_quaternion/summary.json ] \
+	  if [ -d "$(DATA)/7scenes/"$$s ] || [ -d "$(DATA)/cambridge/"$$s ]; then \
+	    [ -f "$(RUNS)/"$$s/posenet_euler/summary.json ] && [ -f "$(RUNS)/"$$s/posenet_quaternion/summary.json ] \
 	      || $(MAKE) reproduce SCENE=$$s || exit 1; \
 	  fi; \
 	done,:)
-	$(CLI) table1 --runs $(RUNS)
+	$(CLI) table1 --runs "$(RUNS)"
 
 sweep: $(STAMP) synth
-	$(CLI) sweep $(SCENE) --data $(DATA) --runs $(RUNS) --iterations $(SWEEP_ITERS) \
-	    --betas $(SWEEP_BETAS) --w2 $(SWEEP_W2) $(GPUFLAG)
+	$(CLI) sweep "$(SCENE)" --data "$(DATA)" --runs "$(RUNS)" --iterations "$(SWEEP_ITERS)" \
+	    --betas "$(SWEEP_BETAS)" --w2 "$(SWEEP_W2)" $(GPUFLAG)
 
 # PoseNet's 7-Scenes split files (<scene>_{train,val}.txt; poses only): runs/real_baselines.{json,md}
 TRAINVAL ?=
 baselines: $(STAMP)
 	@test -n "$(TRAINVAL)" || { echo "make baselines: set TRAINVAL=DIR, the folder of PoseNet's <scene>_train.txt / <scene>_val.txt"; exit 2; }
-	$(CLI) real-baselines $(TRAINVAL) --out $(RUNS)
+	$(CLI) real-baselines "$(TRAINVAL)" --out "$(RUNS)"
 
 # Synthetic appearance, real motion: data/proxy/ (renders, LMDBs) and runs/proxy/ (runs, table).
 PROXY_EVERY ?= 2
@@ -121,9 +121,9 @@ PROXY_ITERS ?= 1500
 PROXY_SEQ_CHECK ?= YZX
 table1-proxy: $(STAMP)
 	@test -n "$(TRAINVAL)" || { echo "make table1-proxy: set TRAINVAL=DIR, the folder of PoseNet's <scene>_train.txt / <scene>_val.txt"; exit 2; }
-	$(CLI) table1-proxy $(TRAINVAL) --data $(DATA)/proxy --runs $(RUNS)/proxy \
-	    --every $(PROXY_EVERY) --iterations $(PROXY_ITERS) --beta $(BETA_DEFAULT) \
-	    $(if $(PROXY_SEQ_CHECK),--seq-check $(PROXY_SEQ_CHECK))
+	$(CLI) table1-proxy "$(TRAINVAL)" --data "$(DATA)/proxy" --runs "$(RUNS)/proxy" \
+	    --every "$(PROXY_EVERY)" --iterations "$(PROXY_ITERS)" --beta "$(BETA_DEFAULT)" \
+	    $(if $(PROXY_SEQ_CHECK),--seq-check "$(PROXY_SEQ_CHECK)")
 
 bench: $(STAMP)
 	$(PY) bench/run.py $(ARGS)

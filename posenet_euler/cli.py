@@ -15,6 +15,12 @@ COMMANDS = (train, test, time, lmdb, synth, run, baseline, demo, sweep, eval, ta
             plot_log, poses, real_baselines, table1_proxy)
 
 
+# Flags that name a file or folder: an empty value is a mistake (a shell variable that was not
+# set), never "the current folder" or "not given".
+PATH_FLAGS = ("weights", "model", "solver", "snapshot", "mean", "out", "lmdb", "data", "runs",
+              "json", "png", "euler_model", "quaternion_model", "labels", "scene", "scenes")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="posenet-euler",
@@ -36,6 +42,13 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     prog = f"posenet-euler {args.command}"
+    empty = next((k for k in PATH_FLAGS if getattr(args, k, None) == ""), None)
+    if empty:       # "" would become "." ("is a directory"), or be skipped as not given
+        sub = getattr(args, "_parser", None)
+        flags = [a.option_strings for a in (sub._actions if sub else []) if a.dest == empty]
+        name = flags[0][0] if flags and flags[0] else empty.upper()
+        print(f"{prog}: error: {name} is an empty string; give a path", file=sys.stderr)
+        return 2
     try:
         return int(args.func(args) or 0)
     except TrainingStopped as exc:

@@ -300,6 +300,30 @@ def replace_folder(tmp: str | os.PathLike, target: str | os.PathLike) -> None:
     _fsync_dir(target.parent)
 
 
+def can_create_in(folder) -> bool:
+    """A file can be made in ``folder`` (os.access says yes to root on a read-only mount); the
+    probe is an unnamed temporary file, gone when closed."""
+    import tempfile
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            return True
+    except OSError:
+        return False
+
+
+def check_output_folder(folder, what: str = "output folder") -> None:
+    """Before the work: ``folder`` exists and takes files, or its nearest existing parent does
+    (the folder is then made when the results are written).  OutputError naming it otherwise."""
+    folder = Path(folder)
+    probe = folder
+    while not os.path.lexists(probe) and probe != probe.parent:
+        probe = probe.parent
+    if not os.path.isdir(probe):
+        raise OutputError(f"{folder}: cannot write the {what}: {probe} is not a folder")
+    if not can_create_in(probe):
+        raise OutputError(f"{folder}: cannot write the {what}: {probe} is not writable")
+
+
 def near_candidates(path: str | os.PathLike, source: str | os.PathLike | None,
                     root: str | os.PathLike | None = None) -> list[tuple[Path, str]]:
     """Where a relative path inside a prototxt may be, in the order they are tried, each with a

@@ -52,9 +52,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _layouts(text: str) -> list[str]:
     from ..data.labels import canonical_layout
     try:
-        return [canonical_layout(t) for t in text.split(",") if t.strip()]
+        out = [canonical_layout(t) for t in text.split(",") if t.strip()]
     except Exception as exc:   # argparse turns this into a usage error
         raise argparse.ArgumentTypeError(str(exc)) from None
+    twice = sorted({k for k in out if out.count(k) > 1})
+    if twice:
+        raise argparse.ArgumentTypeError(f"'{text}' names {', '.join(twice)} more than once; "
+                                         f"give each label layout once")
+    if not out:
+        raise argparse.ArgumentTypeError(f"'{text}' names no label layout")
+    return out
 
 
 def register(sub) -> None:

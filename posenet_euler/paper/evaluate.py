@@ -22,6 +22,8 @@ from .. import log
 from ..data.labels import POSE_FRAME, canonical_layout, quat_of_rotation
 from ..data.manifest import Manifest, read_frames_file
 from ..errors import ConfigError, DataError, NetError
+from ..files import check_output_folder
+from ..inputs import PROTO_LIMIT, check_input
 from ..pose import geometry
 from ..pose.conventions import DEFAULT, EulerConvention, check_compatible, for_dataset
 from ..pose.metrics import summarize_errors
@@ -81,8 +83,7 @@ def find_mean(lmdb, manifest: Manifest | None, explicit=None) -> Path | None:
     """--mean, else the manifest's mean image, else a mean.binaryproto beside the LMDB."""
     if explicit:
         p = Path(explicit)
-        if not p.is_file():
-            raise ConfigError(f"--mean {explicit}: no such file")
+        check_input(p, "mean", PROTO_LIMIT, ConfigError)   # a device, a folder: named as such
         return p
     if manifest is not None:
         return manifest.mean_path()
@@ -209,8 +210,9 @@ def evaluate_to(out, model, weights, lmdb, *, plots: bool = True, mc_samples: in
     if mc_samples:
         from . import bayesian
         mc = bayesian.MCDropout(mc_samples)
-    res = evaluate(model, weights, lmdb, predict=mc, **kw)
     out = Path(out) if out else Path(str(weights).split(",")[0]).resolve().parent
+    check_output_folder(out, "evaluation results")    # before every frame, not after
+    res = evaluate(model, weights, lmdb, predict=mc, **kw)
     if mc:
         bayesian.write_uncertainty(res, mc, out, plots)
     summary = write_results(res, out, plots=plots)

@@ -16,6 +16,7 @@ import difflib
 import json
 import math
 import os
+import shlex
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -266,17 +267,19 @@ def resume_command(scene: str, model: str, tag: str | None = None, runs="runs",
                    data="data", iterations: int | None = None, gpu: str | None = None) -> str:
     """The command that resumes a run: ``make train ... RESUME=1`` when make started it (make
     sets MAKELEVEL), else ``posenet-euler run ... --resume``."""
+    q = shlex.quote      # a scene or folder with a space stays one argument when pasted
     if os.environ.get("MAKELEVEL"):
-        extra = "".join(f" {k}={v}" for k, v in (("ITERS", iterations), ("GPU", gpu))
+        extra = "".join(f" {k}={q(str(v))}" for k, v in (("ITERS", iterations), ("GPU", gpu))
                         if v is not None and v != "")
-        extra += "".join(f" {k}={v}" for k, v, d in (("RUNS", runs, "runs"), ("DATA", data, "data"))
+        extra += "".join(f" {k}={q(str(v))}" for k, v, d in (("RUNS", runs, "runs"),
+                                                             ("DATA", data, "data"))
                          if str(v) != d)
-        return f"make train SCENE={scene} MODEL={model}{extra} RESUME=1"
-    flags = [f"--model {model}"] + [f"--{k} {v}" for k, v in (
+        return f"make train SCENE={q(scene)} MODEL={q(model)}{extra} RESUME=1"
+    flags = [f"--model {q(model)}"] + [f"--{k} {q(str(v))}" for k, v in (
         ("tag", tag), ("runs", runs if str(runs) != "runs" else None),
         ("data", data if str(data) != "data" else None), ("iterations", iterations),
         ("gpu", gpu)) if v is not None and v != ""]
-    return f"posenet-euler run {scene} {' '.join(flags)} --resume"
+    return f"posenet-euler run {q(scene)} {' '.join(flags)} --resume"
 
 
 def run_experiment(scene: str, model: str, *, runs="runs", data="data", tag: str | None = None,

@@ -14,7 +14,7 @@ from ..caffe.io import read_net_param, read_solver_param
 from ..caffe.finite import check_solver_finite
 from ..caffe.upgrade import upgrade_solver
 from ..errors import SolverError
-from ..files import resolve_near
+from ..files import can_create_in, resolve_near
 from ..net import Net
 
 
@@ -57,21 +57,10 @@ def snapshot_prefix(param, source: str | None) -> str:
 
 def check_prefix_writable(prefix: str, source: str | None) -> None:
     folder = os.path.dirname(prefix) or "."
-    if not os.path.isdir(folder) or not os.access(folder, os.W_OK) or not _can_create(folder):
+    if not os.path.isdir(folder) or not os.access(folder, os.W_OK) or not can_create_in(folder):
         where = f" (solver file {source})" if source else ""
         raise SolverError(f"cannot write to snapshot prefix '{prefix}'{where}: make sure that the "
                           f"folder '{folder}' exists and is writable (looked in {Path.cwd()})")
-
-
-def _can_create(folder: str) -> bool:
-    """A file can be made there (os.access says yes to root on a read-only mount); the probe is
-    an unnamed temporary file, gone when closed."""
-    import tempfile
-    try:
-        with tempfile.TemporaryFile(dir=folder):
-            return True
-    except OSError:
-        return False
 
 
 def _merge_state(phase, net_param, override) -> caffe_pb2.NetState:
