@@ -110,6 +110,10 @@ def device_flag(gpu, param, cpu: bool = False, source=None) -> str | None:
     user's explicit ``--cpu-procs``) says CPU; a solver that leaves solver_mode unset (Caffe's
     default, GPU) uses its device when CUDA has it and the CPU otherwise, as before."""
     import torch
+    if param.HasField("device_id") and param.device_id < 0 and gpu in (None, "") and not cpu:
+        where = f"{source}: " if source else ""
+        raise ConfigError(f"{where}device_id: {param.device_id} is not a device (ids are 0, 1, "
+                          f"...); leave it out, or give --cpu-procs 1 to train on the CPU")
     if gpu not in (None, "") or cpu or param.solver_mode != param.GPU:
         return gpu
     count = torch.cuda.device_count() if torch.cuda.is_available() else 0

@@ -155,6 +155,7 @@ def test_other_euler_sequence_manifest_report_and_plot(tmp_path, seven, capsys):
     R = scenes.scene_rotations(scene)[0]["train"]
     from posenet_euler.pose.report import pose_report
     want = pose_report(R, conv, sequences=[f.name.split("/")[0] for f in scene.frames["train"]])
+    want.update(duplicate_frames=0, frames_in_both_splits=0)     # scene_checks' counts
     assert rep == json.loads(json.dumps(want))
 
 

@@ -124,8 +124,8 @@ def test_huge_images_and_sizes_are_refused_in_one_line(tmp_path):
     ]
     want = [f"{bomb}: the image header declares 40000 x 40000 pixels, more than the 268,435,456",
             f"{bomb}: the image header declares 40000 x 40000 pixels",
-            "--resize '100000x100000': at most 16384 pixels a side",
-            "--resize '20000': at most 16384 pixels a side",
+            "--resize '100000x100000': at most 8192 pixels a side",
+            "--resize '20000': at most 8192 pixels a side",
             "--seed -1: the shuffle seed is 0 to 2**63 - 1",
             "synth: 200000 x 480 frames: at most 16384 pixels a side",
             "synth: --seed -1: use 0 to 2**63 - 1"]
@@ -163,3 +163,13 @@ def test_deeply_nested_resume_file_is_one_error(snap):
     (case / "sgd_step_iter_2.resume.json").write_text("[" * 200000 + "]" * 200000)
     with pytest.raises(ModelFileError, match="unreadable resume file \\(nested too deeply\\)"):
         get_solver(case / "sgd_step.solver.prototxt").restore(path)
+
+
+def test_dummy_data_past_the_memory_is_not_allocated_first(monkeypatch):
+    """A constant DummyData top is made at setup; past the memory it is left to the refusal."""
+    monkeypatch.setenv(LIMIT_ENV, str(1 << 30))
+    t0 = time.perf_counter()
+    with pytest.raises(NetError, match=r"needs at least 6\.7 GiB .* largest layers: 'd' 6\.7 GiB"):
+        Net('layer { name: "d" type: "DummyData" top: "x" dummy_data_param { shape { dim: 30000 '
+            'dim: 60000 } } }', phase="TEST")
+    assert time.perf_counter() - t0 < 5

@@ -61,3 +61,11 @@ def test_cpu_override_and_cpu_mode_train(case):
               "--iterations", "1"]]
     for r in cli_cases(cases, case):
         assert r["rc"] == 0 and "Use CPU." in r["stderr"], r["stderr"][-1500:]
+
+
+def test_a_negative_device_id_is_refused(case):
+    before = tree_hashes(case)
+    (r,) = cli_cases([["train", "--solver", _variant(case, "neg.prototxt", "device_id: -1\n")]],
+                     case)
+    assert "neg.prototxt: device_id: -1 is not a device (ids are 0, 1, ...)" in error_line(r)
+    assert tree_hashes(case) == before

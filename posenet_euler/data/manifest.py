@@ -26,13 +26,16 @@ DEFAULT_RESIZE = (455, 256)        # (width, height), PoseNet's cv2.resize(X, (4
 
 # -- sizes ------------------------------------------------------------------------------------
 
+RESIZE_MAX_PIXELS = 1 << 24
+
+
 def _check_resize_size(text, w: int, h: int) -> None:
-    """The resized image is decoded into memory like any image: at most 16,384 a side (OpenCV's
-    resize takes at most 32,767) and 2**28 pixels (image_size.MAX_IMAGE_PIXELS)."""
-    from ..image_size import MAX_IMAGE_PIXELS
-    if max(w, h) > 16384 or w * h > MAX_IMAGE_PIXELS:
-        raise ConfigError(f"--resize '{text}': at most 16384 pixels a side and {MAX_IMAGE_PIXELS:,} "
-                          f"pixels in all (455x256 is PoseNet's)")
+    """The resized frames, their mean and its uint32 sums are held in memory: at most 8,192 a
+    side and 2**24 pixels (4096 x 4096; 16384 x 16384 had the build killed by the OOM killer
+    with 20 GiB available: a uint32 sum of 3 x 2**28 values per chunk is 3 GiB)."""
+    if max(w, h) > 8192 or w * h > RESIZE_MAX_PIXELS:
+        raise ConfigError(f"--resize '{text}': at most 8192 pixels a side and "
+                          f"{RESIZE_MAX_PIXELS:,} pixels in all (455x256 is PoseNet's)")
 
 
 def parse_resize(text) -> tuple | int | None:

@@ -8,6 +8,8 @@ y``) stay; every other top is refilled on each forward from the layer's own gene
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ..caffe import caffe_pb2
@@ -50,9 +52,16 @@ class DummyDataLayer(Layer):
         seed = int(torch.randint(0, 2 ** 62, (1,), generator=self.ctx.generator).item())
         self._gen = torch.Generator().manual_seed(seed)
         self.fixed = []
+        budget, need = self.ctx.memory, 0
         for s, f, again in zip(shapes, self.fillers, self.refill):
             self._check_size(s, "a DummyData top")
-            self.fixed.append(None if again else fill(torch.empty(s), f, self._gen, self))
+            need += 4 * math.prod(s)
+            # The net charges these tops after setup; a constant top made now must not be the
+            # allocation that runs the machine out of memory first (memory.py).
+            if again or (budget is not None and budget.total + need > budget.limit):
+                self.fixed.append(None)
+            else:
+                self.fixed.append(fill(torch.empty(s), f, self._gen, self))
         self.shapes = shapes
         return shapes
 
