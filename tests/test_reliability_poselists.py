@@ -124,3 +124,13 @@ def test_lmdb_command_refuses_and_reports(tmp_path):
     assert report["train"]["duplicate_frames"] == 1
     after = tree_hashes(tmp_path)
     assert {k: v for k, v in after.items() if not k.startswith("out_dup")} == before
+
+
+def test_poses_command_prints_the_counts(tmp_path):
+    from posenet_euler.paper.poses import scene_poses
+    root = make_cambridge(tmp_path / "Kings", size=(8, 6))
+    lines = _lines(root / "dataset_train.txt")
+    (root / "dataset_train.txt").write_text("\n".join(lines + [lines[3]]) + "\n")
+    out = scene_poses(str(root), png=tmp_path / "p.png")
+    warned = [l for l in out.lines if l.startswith("warning: ")]
+    assert len(warned) == 1 and "Kings train: 1 frame listing(s) repeat a frame" in warned[0]

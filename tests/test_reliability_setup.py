@@ -64,8 +64,8 @@ def test_cpu_override_and_cpu_mode_train(case):
 
 
 def test_a_negative_device_id_is_refused(case):
+    solver = _variant(case, "neg.prototxt", "device_id: -1\n")
     before = tree_hashes(case)
-    (r,) = cli_cases([["train", "--solver", _variant(case, "neg.prototxt", "device_id: -1\n")]],
-                     case)
+    (r,) = cli_cases([["train", "--solver", solver]], case)
     assert "neg.prototxt: device_id: -1 is not a device (ids are 0, 1, ...)" in error_line(r)
     assert tree_hashes(case) == before

@@ -344,7 +344,8 @@ class Net:
             elif bshapes == layer.bottom_shapes:
                 shapes = layer.top_shapes
             else:
-                ctx = dataclasses.replace(layer.ctx, generator=torch.Generator().manual_seed(0))
+                ctx = dataclasses.replace(layer.ctx, generator=torch.Generator().manual_seed(0),
+                                          memory=None)
                 twin = type(layer)(layer.param, bshapes, ctx)
                 for j, (p, q) in enumerate(zip(layer.blobs, twin.blobs)):
                     if tuple(p.shape) != tuple(q.shape):
