@@ -146,7 +146,7 @@ def prepare(scene: str, model: str, *, runs="runs", data="data", tag: str | None
     if resume and not (folder / "run.json").is_file():
         raise ConfigError(f"{folder}: no run to resume (no run.json); start it without --resume")
     if resume:          # checked before anything in the folder moves
-        run = _resumed(folder, scene, spec, iterations, orientation_weight)
+        run = _resumed(folder, scene, spec, iterations, orientation_weight, db)
         set_aside(folder, resume=True)
         return run
     set_aside(folder, resume=resume)
@@ -197,7 +197,7 @@ def prepare(scene: str, model: str, *, runs="runs", data="data", tag: str | None
 
 
 def _resumed(folder: Path, scene: str, spec, iterations: int | None,
-             orientation_weight: float | None) -> Run:
+             orientation_weight: float | None, db: Path) -> Run:
     """The run to resume, from its own resolved ``solver.prototxt`` and ``train_val.prototxt``
     (not rebuilt from caffe_models/ and the flags), so every setting it started with persists:
     ``--beta 7777`` stays loss_weight 7777, whatever the resume command says.  ``--iterations``
@@ -218,7 +218,7 @@ def _resumed(folder: Path, scene: str, spec, iterations: int | None,
     if iterations is not None and int(iterations) != solver.max_iter:
         solver.max_iter = int(iterations)
         atomic_write(folder / "solver.prototxt", text_format.MessageToString(solver))
-    return Run(scene, spec, folder, Path(info.get("lmdb") or ""), solver.max_iter)
+    return Run(scene, spec, folder, Path(info.get("lmdb") or db), solver.max_iter)
 
 
 def train(run: Run, weights: str | None = None, gpu: str | None = None, fastpath=None,
