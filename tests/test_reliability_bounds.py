@@ -173,3 +173,11 @@ def test_dummy_data_past_the_memory_is_not_allocated_first(monkeypatch):
         Net('layer { name: "d" type: "DummyData" top: "x" dummy_data_param { shape { dim: 30000 '
             'dim: 60000 } } }', phase="TEST")
     assert time.perf_counter() - t0 < 5
+
+
+def test_deeply_nested_manifest_is_one_error(tmp_path):
+    from posenet_euler.data.manifest import Manifest
+    (tmp_path / "manifest.json").write_text("[" * 200000 + "]" * 200000)
+    with pytest.raises(DataError, match=r"manifest.json: cannot read the manifest \(nested too "
+                                        r"deeply\)"):
+        Manifest.read(tmp_path)

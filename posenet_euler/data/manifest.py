@@ -149,6 +149,8 @@ class Manifest:
             raise DataError(f"{path}: no manifest (build the folder with `posenet-euler lmdb`)")
         try:        # bounded and regular-only (a FIFO or a folder is named, never opened)
             doc = json.loads(read_input(path, "manifest", MANIFEST_LIMIT, DataError))
+        except RecursionError:      # '[[[[...' deeper than the interpreter's stack
+            raise DataError(f"{path}: cannot read the manifest (nested too deeply)") from None
         except ValueError as exc:
             raise DataError(f"{path}: cannot read the manifest ({exc})") from None
         return cls.from_dict(doc, lmdb_dir, str(path))

@@ -205,8 +205,13 @@ def _resumed(folder: Path, scene: str, spec, iterations: int | None,
     try:
         info = json.loads((folder / "run.json").read_text())
         solver = read_solver_param(folder / "solver.prototxt")
+    except RecursionError:
+        raise ConfigError(f"{folder / 'run.json'}: cannot read the run being resumed (nested too "
+                          f"deeply)") from None
     except (OSError, ValueError) as exc:
         raise ConfigError(f"{folder}: cannot read the run being resumed ({exc})") from None
+    if not isinstance(info, dict):
+        raise ConfigError(f"{folder / 'run.json'}: not a run description (a JSON object)")
     if not (folder / "train_val.prototxt").is_file():
         raise ConfigError(f"{folder / 'train_val.prototxt'}: missing; the run cannot be resumed "
                           f"with its own net (start it again without --resume)")

@@ -63,7 +63,7 @@ def _stamp(folder: Path) -> str:
     """When the earlier run started: its run.json's 'created', else its newest file's time."""
     try:
         created = json.loads((folder / "run.json").read_text()).get("created")
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError, AttributeError):
         created = None
     if not created:
         times = [p.stat().st_mtime for p in folder.iterdir() if p.name != PREVIOUS]
@@ -124,6 +124,8 @@ def record_resume(run: Run, snapshot: str, command: str) -> None:
     path = run.folder / "run.json"
     try:
         info = json.loads(path.read_text())
+    except RecursionError:
+        raise ConfigError(f"{path}: cannot read the run being resumed (nested too deeply)") from None
     except (OSError, ValueError) as exc:
         raise ConfigError(f"{path}: cannot read the run being resumed ({exc})") from None
     info.setdefault("resumed", []).append({
