@@ -26,6 +26,18 @@ DEFAULT_RESIZE = (455, 256)        # (width, height), PoseNet's cv2.resize(X, (4
 
 # -- sizes ------------------------------------------------------------------------------------
 
+RESIZE_MAX_PIXELS = 1 << 24
+
+
+def _check_resize_size(text, w: int, h: int) -> None:
+    """The resized frames, their mean and its uint32 sums are held in memory: at most 8,192 a
+    side and 2**24 pixels (4096 x 4096; 16384 x 16384 had the build killed by the OOM killer
+    with 20 GiB available: a uint32 sum of 3 x 2**28 values per chunk is 3 GiB)."""
+    if max(w, h) > 8192 or w * h > RESIZE_MAX_PIXELS:
+        raise ConfigError(f"--resize '{text}': at most 8192 pixels a side and "
+                          f"{RESIZE_MAX_PIXELS:,} pixels in all (455x256 is PoseNet's)")
+
+
 def parse_resize(text) -> tuple | int | None:
     """'455x256' → (455, 256) (width, height); '256' → 256 (shorter side); 'none' or '0' → None."""
     if text is None or isinstance(text, (tuple, int)):
@@ -39,10 +51,12 @@ def parse_resize(text) -> tuple | int | None:
         if "x" in s:
             w, h = (int(v) for v in s.split("x", 1))
             if w > 0 and h > 0:
+                _check_resize_size(text, w, h)
                 return (w, h)
         else:
             v = int(s)
             if v > 0:
+                _check_resize_size(text, v, v)
                 return v
     except ValueError:
         pass
@@ -135,6 +149,8 @@ class Manifest:
             raise DataError(f"{path}: no manifest (build the folder with `posenet-euler lmdb`)")
         try:        # bounded and regular-only (a FIFO or a folder is named, never opened)
             doc = json.loads(read_input(path, "manifest", MANIFEST_LIMIT, DataError))
+        except RecursionError:      # '[[[[...' deeper than the interpreter's stack
+            raise DataError(f"{path}: cannot read the manifest (nested too deeply)") from None
         except ValueError as exc:
             raise DataError(f"{path}: cannot read the manifest ({exc})") from None
         return cls.from_dict(doc, lmdb_dir, str(path))

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError, DataError
+from ..image_size import check_image_pixels
 from ..pose.conventions import EulerConvention, for_dataset
 
 
@@ -51,6 +52,7 @@ def _prepared(path, size, c, h, w, mean_arr) -> np.ndarray:
     from ..data.lmdb_writer import resize_image
     from ..inputs import check_input
     check_input(path, "image", None, DataError)     # a FIFO would block cv2.imread
+    check_image_pixels(path, DataError)             # a 40,000² PNG header: refused before decoding
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise DataError(f"{path}: cannot read this image")

@@ -11,9 +11,10 @@ from pathlib import Path
 
 from ..caffe import caffe_pb2
 from ..caffe.io import read_net_param, read_solver_param
+from ..caffe.finite import check_solver_finite
 from ..caffe.upgrade import upgrade_solver
 from ..errors import SolverError
-from ..files import resolve_near
+from ..files import can_create_in, resolve_near
 from ..net import Net
 
 
@@ -25,6 +26,7 @@ def read_param(solver, source=None):
         param.CopyFrom(solver)
         if param.HasField("solver_type"):
             upgrade_solver(param, source or "<SolverParameter>")
+        check_solver_finite(param, source or "<SolverParameter>", SolverError)
         return param, (str(source) if source else None)
     if isinstance(solver, (str, os.PathLike)) and os.path.isfile(solver):
         return read_solver_param(solver), str(solver)
@@ -55,7 +57,7 @@ def snapshot_prefix(param, source: str | None) -> str:
 
 def check_prefix_writable(prefix: str, source: str | None) -> None:
     folder = os.path.dirname(prefix) or "."
-    if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+    if not os.path.isdir(folder) or not os.access(folder, os.W_OK) or not can_create_in(folder):
         where = f" (solver file {source})" if source else ""
         raise SolverError(f"cannot write to snapshot prefix '{prefix}'{where}: make sure that the "
                           f"folder '{folder}' exists and is writable (looked in {Path.cwd()})")
