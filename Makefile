@@ -31,7 +31,8 @@ GPU      ?=
 ITERS    ?=
 RESUME   ?=
 REPRODUCE ?=
-JOBS     ?= 2
+# pytest-xdist workers: the cores this process may use (affinity), each worker one torch thread.
+JOBS     ?= $(shell $(PYTHON) -c 'import os; print(len(os.sched_getaffinity(0)))' 2>/dev/null || echo 2)
 DATA     ?= data
 RUNS     ?= runs
 # β of PoseNet's quaternion loss per scene (caffe_models/README.md: none is published per scene;

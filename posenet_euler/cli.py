@@ -4,10 +4,16 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .commands import (baseline, demo, eval, lmdb, plot_log, poses, predict, real_baselines, run,
-                       sweep, synth, table1, table1_proxy, test, time, train)
-from .errors import PosenetEulerError, TrainingStopped, UsageError
-from .files import describe_os_error
+from . import threads
+
+# Before any command module imports torch: its OpenMP runtime reads the wait policy once, when it
+# loads (PASSIVE: threads with no work sleep; posenet_euler/threads.py has the measurements).
+threads.prepare_environment()
+
+from .commands import (baseline, demo, eval, lmdb, plot_log, poses, predict,  # noqa: E402
+                       real_baselines, run, sweep, synth, table1, table1_proxy, test, time, train)
+from .errors import PosenetEulerError, TrainingStopped, UsageError  # noqa: E402
+from .files import describe_os_error  # noqa: E402
 
 # The command table, in --help order; each module has register(subparsers) and imports what it
 # needs only when it runs, so `posenet-euler --help` stays fast.
@@ -19,6 +25,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="posenet-euler",
         description="Caffe-faithful PoseNet / Euler-loss camera relocalization in PyTorch.")
+    parser.add_argument("--threads", type=int, metavar="N",
+                        help="torch intra-op threads (default: chosen from the cores available, "
+                             "their load and the net; OMP_NUM_THREADS or POSENET_EULER_THREADS "
+                             "also set it)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for mod in COMMANDS:
@@ -36,6 +46,12 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     prog = f"posenet-euler {args.command}"
+    if args.threads is not None and args.threads < 1:
+        parser.error("--threads must be at least 1")
+    # The command's own process sets its threads once it knows its net (an in-process caller,
+    # e.g. a test passing argv, keeps its own unless it passes --threads).
+    if argv is None or args.threads is not None:
+        threads.manage(args.threads)
     try:
         return int(args.func(args) or 0)
     except TrainingStopped as exc:
@@ -54,6 +70,8 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        threads.manage(None, off=True)
 
 
 if __name__ == "__main__":

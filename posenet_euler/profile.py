@@ -1,4 +1,5 @@
-"""Per-layer forward and backward times of a Net, the way ``caffe time`` reports them."""
+"""Per-layer forward and backward times of a Net, the way ``caffe time`` reports them, with each
+layer's floating-point operations (:mod:`posenet_euler.flops`) on the shapes of the timed pass."""
 from __future__ import annotations
 
 import time
@@ -6,6 +7,7 @@ from collections import OrderedDict
 
 import torch
 
+from .flops import net_flops
 from .net import Net
 
 
@@ -113,6 +115,8 @@ def benchmark(net: Net, iterations: int = 10, inputs: dict | None = None, warmup
     # sets of activations made the command's peak RSS 5,682 MiB at batch 64, a training step
     # 3,362 MiB).
     needs = bottoms_needing_diffs(net)
+    counts = {r["name"]: r for r in net_flops(net, {k: tuple(v.shape) for k, v in
+                                                    net.blobs.items()}, needs)}
     net.blobs, net.loss = OrderedDict(), None
     layer_backward_times(net, inputs, bwd, needs, iterations)
     n = float(iterations)
@@ -121,7 +125,9 @@ def benchmark(net: Net, iterations: int = 10, inputs: dict | None = None, warmup
         "iterations": iterations,
         "per_iteration_ms": [1000 * t for t in iters],
         "layers": [{"name": k, "type": by_name[k].TYPE, "forward_ms": 1000 * fwd[k] / n,
-                    "backward_ms": 1000 * bwd[k] / n} for k in net.layer_names],
+                    "backward_ms": 1000 * bwd[k] / n,
+                    "forward_flops": counts[k]["forward_flops"],
+                    "backward_flops": counts[k]["backward_flops"]} for k in net.layer_names],
         "forward_ms": 1000 * fwd_total / n,
         "backward_ms": 1000 * bwd_total / n,
         "forward_backward_ms": 1000 * (fwd_total + bwd_total) / n,

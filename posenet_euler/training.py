@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from . import fastpath as _fastpath
-from . import log
+from . import log, threads
 from .errors import ConfigError, UsageError
 
 SIGNAL_EFFECTS = ("stop", "snapshot", "none")
@@ -220,6 +220,7 @@ def train(solver, *, weights=None, snapshot=None, gpu=None, cpu_procs=None, iter
         with SignalHandler(sigint_effect, sighup_effect) as handler:
             s = solver_class(param.type)(param, device=device, source=source, dist=group,
                                          fastpath=fast)
+            threads.configure_for_net(s.net)   # the command's threads, before any batch
             s.set_action_function(handler.requested_action)
             s.progress_seconds = progress_seconds
             s.callbacks.append(Progress(progress_seconds, param.max_iter))

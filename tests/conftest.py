@@ -9,9 +9,14 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 
-# Each pytest-xdist worker is one process per core: torch's own thread pool inside each would
-# oversubscribe the cores, and OpenMP spin-waiting then slows tiny ops by 10-30x.
+# Each pytest-xdist worker is one process per core (the Makefile's JOBS: the cores available):
+# torch's own thread pool inside each would oversubscribe the cores, and OpenMP spin-waiting then
+# slows tiny ops by 10-30x. So workers x threads <= cores: one thread per worker, and the same for
+# the commands a test starts (OMP_NUM_THREADS is inherited; the command's thread policy keeps a
+# value the user set). Threads with no work sleep (PASSIVE), set before torch loads OpenMP.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
 
     torch.set_num_threads(1)

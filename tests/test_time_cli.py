@@ -78,3 +78,34 @@ def test_layer_backward_replay_skips_bottoms_caffe_does_not_backpropagate_into()
     net.forward()
     needs = bottoms_needing_diffs(net)
     assert needs["conv"] == [False] and needs["relu"] == [True] and needs["loss"] == [True, False]
+
+
+def test_time_prints_operations_and_gflops_per_layer_type(tmp_path):
+    import torch
+
+    model = tmp_path / "net.prototxt"
+    model.write_text(NET)
+    buf = io.StringIO()
+    log.set_stream(buf)
+    n = torch.get_num_threads()
+    try:
+        assert main(["--threads", "1", "time", "--model", str(model), "--iterations", "2",
+                     "--batch", "3"]) == 0
+    finally:
+        log.set_stream(None)
+        torch.set_num_threads(n)
+    out = buf.getvalue()
+    # conv: 3 x 4 x 6 x 6 tops, 3 x 3 x 3 per top: 2 x 3888 x 27 + 432 bias forward; backward
+    # weights and bias only (the Input blob takes no diff).
+    conv = 2 * 3 * 4 * 6 * 6 * 27 + 3 * 4 * 6 * 6
+    assert f"Convolution\t1 layers, {conv / 1e9:.4g} / {conv / 1e9:.4g} GFLOP, " in out
+    assert "Achieved GFLOP/s per layer type (forward / backward):" in out
+    assert "GFLOP counted" in out
+    assert "Threads: 1 intra-op (--threads; " in out and "OMP wait policy" in out
+
+
+def test_benchmark_rows_carry_the_operation_counts():
+    net = Net(NET)
+    by = {l["name"]: l for l in benchmark(net, iterations=1, inputs={})["layers"]}
+    assert by["fc"]["forward_flops"] == 2 * 2 * 36 * 4 + 2 * 4      # 2 x 4x3x3 pooled -> 4
+    assert by["relu"]["forward_flops"] == 2 * 4 * 6 * 6

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import fastpath, log
+from .. import fastpath, log, threads
 from ..errors import UsageError
 from ..net import Net
 from ..devices import select_device
@@ -25,6 +25,7 @@ def register(sub):
 def run(args) -> int:
     if args.iterations < 1:
         raise UsageError("--iterations must be at least 1")
+    from ..flops import by_type
     from ..profile import benchmark
 
     fast = fastpath.FastPath.from_args(args)
@@ -41,6 +42,10 @@ def run(args) -> int:
         if args.batch and shape:
             shape[0] = args.batch
         inputs[name] = rng.standard_normal(shape).astype(np.float32)
+    first = next(iter(inputs.values()), None)
+    scale = (args.batch / net.blob_shapes[net.inputs[0]][0]) if args.batch and first is not None \
+        else 1.0
+    threads.configure_for_net(net, scale)
     log.info("*** Benchmark begins ***")
     log.info(f"Testing for {args.iterations} iterations.")
     with fast.autocast():
@@ -56,5 +61,21 @@ def run(args) -> int:
     log.info(f"Average Backward pass: {res['backward_ms']:.5g} ms.")
     log.info(f"Average Forward-Backward: {res['forward_backward_ms']:.5g} ms.")
     log.info(f"Total Time: {res['forward_backward_ms'] * args.iterations:.5g} ms.")
+    # Not in caffe time: achieved GFLOP/s per layer type (posenet_euler/flops.py's closed forms;
+    # a type without one prints "not counted").
+    log.info("Achieved GFLOP/s per layer type (forward / backward):")
+    types = by_type(res["layers"])
+    tw = max(len(t) for t in types)
+    for t, v in sorted(types.items(), key=lambda kv: -(kv[1]["forward_ms"] + kv[1]["backward_ms"])):
+        if not v["counted"]:
+            log.info(f"{t:>{tw}}\t{v['layers']} layers: not counted")
+            continue
+        rate = " / ".join("-" if g is None else f"{g:.4g}"
+                          for g in (v["forward_gflops"], v["backward_gflops"]))
+        log.info(f"{t:>{tw}}\t{v['layers']} layers, {v['forward_flops'] / 1e9:.4g} / "
+                 f"{v['backward_flops'] / 1e9:.4g} GFLOP, {rate} GFLOP/s.")
+    total = sum(v["forward_flops"] + v["backward_flops"] for v in types.values() if v["counted"])
+    log.info(f"Forward-Backward: {total / 1e9:.4g} GFLOP counted, "
+             f"{total / res['forward_backward_ms'] / 1e6:.4g} GFLOP/s.")
     log.info("*** Benchmark ends ***")
     return 0

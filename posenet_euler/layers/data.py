@@ -19,7 +19,7 @@ import os
 import numpy as np
 import torch
 
-from .. import log
+from .. import log, threads
 from ..caffe import caffe_pb2
 from ..errors import DataError
 from ..data.lmdb_reader import (LmdbReader, datum_to_array, decode_flag, has_pixel_bytes, view_datum,
@@ -114,11 +114,14 @@ def default_workers() -> int:
     """This process's share of the cores (LOCAL_WORLD_SIZE ranks share a machine), at least 1;
     the Prefetcher uses no more than its depth. The threads sleep while the queue is full, so in
     CPU training they cost nothing beside the model; on a GPU host they are what feeds it."""
+    policy = threads.current()
+    if policy is not None:          # the command counted them with its intra-op threads
+        return policy.prefetch
     try:
         local = max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
     except ValueError:
         local = 1
-    return max(1, (os.cpu_count() or 1) // local)
+    return max(1, threads.available_cores() // local)
 
 
 @register("Data")

@@ -1,0 +1,100 @@
+"""The thread policy (posenet_euler/threads.py): given cores, affinity, cgroup quota, load and
+the environment, the threads and wait policy it chooses; no timing here (make bench measures)."""
+from __future__ import annotations
+
+import pytest
+
+from posenet_euler import threads
+from posenet_euler.threads import available_cores, cgroup_cores, choose, environment_defaults
+
+
+def test_cgroup_quota_rounds_up_and_max_means_none():
+    assert cgroup_cores("200000 100000") == 2
+    assert cgroup_cores("150000 100000") == 2
+    assert cgroup_cores("50000 100000") == 1
+    assert cgroup_cores("max 100000") is None
+    assert cgroup_cores(None) is None
+    assert cgroup_cores("garbage") is None
+
+
+def test_available_cores_is_the_affinity_capped_by_the_quota():
+    assert available_cores(affinity=8) == 8
+    assert available_cores(affinity=8, cpu_max="300000 100000") == 3
+    assert available_cores(affinity=2, cpu_max="800000 100000") == 2
+    assert available_cores(affinity=4, cpu_max="max 100000") == 4
+
+
+def test_large_nets_use_every_core_idle_or_loaded_and_sleep_when_waiting():
+    for load in (0.0, 2.0, 7.5):
+        p = choose(2, load, {}, "large")
+        assert (p.threads, p.prefetch, p.wait_policy, p.source) == (2, 2, "PASSIVE", "default")
+    assert choose(16, 3.0, {}, "unknown").threads == 16
+
+
+def test_small_nets_take_the_cores_the_others_leave_at_least_one():
+    assert choose(2, 0.0, {}, "small").threads == 2
+    assert choose(2, 0.4, {}, "small").threads == 2
+    assert choose(2, 1.0, {}, "small").threads == 1
+    assert choose(2, 2.0, {}, "small").threads == 1
+    assert choose(2, 9.0, {}, "small").threads == 1
+    assert choose(8, 3.0, {}, "small").threads == 5
+    assert choose(2, 2.0, {}, "small").prefetch == 1
+
+
+def test_the_user_always_wins():
+    assert choose(2, 0.0, {"OMP_NUM_THREADS": "1"}, "large").threads == 1
+    p = choose(2, 0.0, {"OMP_NUM_THREADS": "6"}, "small")
+    assert (p.threads, p.source, p.prefetch) == (6, "OMP_NUM_THREADS", 2)
+    p = choose(2, 0.0, {"OMP_NUM_THREADS": "1", threads.ENV_THREADS: "3"}, "large")
+    assert (p.threads, p.source) == (3, "--threads")
+    assert choose(2, 0.0, {"OMP_NUM_THREADS": "1"}, "large", flag=4).threads == 4
+    assert choose(2, 0.0, {"OMP_WAIT_POLICY": "active"}, "large").wait_policy == "ACTIVE"
+    # Not a count: ignored, the default rule applies.
+    assert choose(2, 0.0, {"OMP_NUM_THREADS": "zero"}, "large").source == "default"
+
+
+def test_ranks_on_one_machine_share_its_cores():
+    assert choose(8, 0.0, {"LOCAL_WORLD_SIZE": "4"}, "large").threads == 2
+    assert choose(2, 0.0, {"LOCAL_WORLD_SIZE": "4"}, "large").threads == 1
+
+
+def test_torch_opt_out_changes_nothing():
+    env = {threads.ENV_THREADS: "torch"}
+    assert environment_defaults(env) == {}
+    p = choose(2, 2.0, env, "small")
+    assert p.source == "torch" and "torch's defaults" in p.line()
+
+
+def test_environment_defaults_keep_what_the_user_set():
+    assert environment_defaults({}) == {"OMP_WAIT_POLICY": "PASSIVE", "KMP_BLOCKTIME": "0"}
+    assert environment_defaults({"OMP_WAIT_POLICY": "ACTIVE", "KMP_BLOCKTIME": "200"}) == {}
+
+
+def test_the_log_line_says_threads_cores_load_and_policy():
+    assert choose(2, 0.3, {}, "large").line() == (
+        "Threads: 2 intra-op (2 cores available, load 0.3; large net), 2 data prefetch, "
+        "OMP wait policy PASSIVE")
+    assert "OMP_NUM_THREADS" in choose(2, 0.3, {"OMP_NUM_THREADS": "1"}, "small").line()
+
+
+@pytest.mark.parametrize("gflop,kind", [(None, "unknown"), (1.6, "small"), (25.0, "large")])
+def test_workload_from_forward_operations(gflop, kind):
+    assert threads.workload_of(None if gflop is None else gflop * 1e9) == kind
+
+
+def test_configure_for_net_only_when_the_command_manages_threads(monkeypatch):
+    import torch
+
+    threads.manage(None, off=True)
+    assert threads.configure_for_net(object()) is None
+    n = torch.get_num_threads()
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    threads.manage(None)
+    try:
+        p = threads.configure_for_net(object(), 1.0)   # not a net: counted as unknown
+        assert p.threads == 1 and p.workload == "unknown" and threads.current() is p
+        assert torch.get_num_threads() == 1
+    finally:
+        threads.manage(None, off=True)
+        threads._current = None
+        torch.set_num_threads(n)
