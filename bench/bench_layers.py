@@ -3,7 +3,8 @@
 The same code path as the command (``posenet_euler.profile.benchmark``, random Input blobs) on the
 train_val net with an Input layer (``make bench``: batch 64), TRAIN phase. Layer backward times
 are measured one layer at a time (each replayed on its bottoms), so their sum exceeds the whole
-backward pass.
+backward pass. Each layer type's operations (posenet_euler/flops.py) and achieved GFLOP/s come
+with it.
 
 ``python bench/bench_layers.py [--batch 8] [--iterations 2] [--top 10]`` prints JSON.
 """
@@ -20,6 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import torch  # noqa: E402
 
 import netdefs  # noqa: E402
+from posenet_euler.flops import by_type as flops_by_type  # noqa: E402
 from posenet_euler.malloc import keep_freed_memory  # noqa: E402
 from posenet_euler.net import Net  # noqa: E402
 from posenet_euler.profile import benchmark  # noqa: E402
@@ -45,8 +47,16 @@ def run(batch: int = 8, iterations: int = 2, top: int = 10, size: int = 224) -> 
     total = sum(l["total_ms"] for l in layers) or 1.0
     slow = sorted(layers, key=lambda l: -l["total_ms"])[:top]
     r = lambda v: round(v, 2)  # noqa: E731
+    counted = flops_by_type(res["layers"])
     return {
         "batch": batch, "iterations": iterations,
+        "forward_gflop": round(sum(l["forward_flops"] or 0 for l in layers) / 1e9, 3),
+        "backward_gflop": round(sum(l["backward_flops"] or 0 for l in layers) / 1e9, 3),
+        "gflops_by_type": {k: {"forward_gflop": round(v["forward_flops"] / 1e9, 3),
+                               "backward_gflop": round(v["backward_flops"] / 1e9, 3),
+                               "forward_gflops": v["forward_gflops"],
+                               "backward_gflops": v["backward_gflops"], "counted": v["counted"]}
+                           for k, v in counted.items()},
         "forward_ms": r(res["forward_ms"]), "backward_ms": r(res["backward_ms"]),
         "forward_backward_ms": r(res["forward_backward_ms"]),
         "top_layers": [{"name": l["name"], "type": l["type"], "forward_ms": r(l["forward_ms"]),

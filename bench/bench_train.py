@@ -259,7 +259,14 @@ def run_fastpaths(variants: dict[str, FastPath], batch=8, size=224, warmup=2, it
     inputs = make_inputs(batch, size, device=device)
     runners = {"fp32": OursFast(make_solver(batch, size, device), inputs, FastPath())}
     for name, fp in variants.items():
-        runners[name] = OursFast(make_solver(batch, size, device), inputs, fp)
+        solver = make_solver(batch, size, device)
+        if name.endswith(TORCH_LRN):        # the fast path as before issue 26: LRN not converted
+            for layer in solver.net.layers:
+                if layer.TYPE == "LRN":
+                    layer.convert_for_compiled = False
+        runners[name] = OursFast(solver, inputs, fp)
+        if name.endswith(TORCH_LRN):
+            runners[name].label += " (LRN: torch formulation, as before)"
         if with_handwritten:
             runners[f"handwritten_{name}"] = Handwritten(runners[name].net, inputs, fp)
     times = round_robin(runners, warmup, iters, device, deadline)
@@ -273,7 +280,7 @@ def run_fastpaths(variants: dict[str, FastPath], batch=8, size=224, warmup=2, it
         entry = dict(summarize(times[name], batch), label=runners[name].label,
                      speedup_vs_fp32=round(base / statistics.median(times[name]), 3),
                      speedup_vs_fp32_of_min=round(base_min / min(times[name]), 3))
-        if name in variants:
+        if name in variants and not name.endswith(TORCH_LRN):
             entry["vs_fp32"] = output_difference(variants[name], min(batch, 4), size, device)
         out[name] = entry
     return out
@@ -290,6 +297,8 @@ VARIANTS = {
     "channels_last_fp16_cudnn": FastPath(channels_last=True, amp="fp16", cudnn_benchmark=True),
     "fp32_cudnn": FastPath(cudnn_benchmark=True),
 }
+TORCH_LRN = "_torch_lrn"
+VARIANTS.update({f"{k}{TORCH_LRN}": VARIANTS[k] for k in ("channels_last", "channels_last_bf16")})
 
 
 def main(argv=None) -> int:

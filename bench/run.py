@@ -1,14 +1,18 @@
 """``make bench``: every CPU performance figure of the project, into bench/results.json and a table.
 
 Each part runs in its own subprocess (own memory peak, own torch state, a timeout) within one
-overall budget (default 840 s); a part that does not fit is recorded as skipped, never guessed.
+overall budget (default 600 s); a part that does not fit is recorded as skipped, never guessed.
 results.json is rewritten atomically after every part, so an interrupted run keeps what it measured.
 
-Parts, most important first: forward + backward of the full net at batch 8, 32 and 64 with peak memory,
+Parts, most important first: the GEMM peak of this machine on the same threads (bench_peak.py),
+forward + backward of the full net at batch 8, 32 and 64 with peak memory,
 ours and the hand-written module, each in a fresh process (bench/bench_step.py); the training
 iteration ours vs hand-written with the equality check (bench_train.py); deploy latency at batch 1
-(bench_infer.py); per-layer times at batch 64 (``posenet-euler time``'s code); start-up costs;
-LMDB build memory; the data pipeline; the fast paths; torch.compile only with ``--compile``.
+(bench_infer.py); training idle and beside two busy processes (bench_load.py); per-layer times
+and GFLOP/s at batch 64 (``posenet-euler time``'s code); start-up costs;
+LMDB build memory; the data pipeline; the fast paths (bf16 only on a CPU with native bf16, or
+with ``--bf16``); torch.compile only with ``--compile``. Achieved GFLOP/s are divided by the peak
+of the same run (bench/report.py's summary).
 Caffe's figures are a reference measured elsewhere (bench/report.py): printed, never divided into.
 
 The machine is described (CPU model, cores, load average before and after each part, and the CPU
@@ -29,6 +33,9 @@ import time
 from pathlib import Path
 
 from report import CAFFE_REFERENCE, GOALS, summary, table
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from posenet_euler.results import Provenance, write_results  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
@@ -137,24 +144,40 @@ def part(cmd: list[str], timeout: float, json_file: Path | None = None) -> dict:
     return meta
 
 
+_PROVENANCE: Provenance | None = None
+
+
 def write(results: dict, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(results, indent=2) + "\n")
-    os.replace(tmp, path)
+    """results.json with its meta block (posenet_euler/results.py), atomically, after each part."""
+    write_results(path, results, _PROVENANCE)
+
+
+def native_bf16(flags: list[str]) -> bool:
+    """Whether this CPU multiplies bf16 in hardware (AVX512-BF16 or AMX); without, torch emulates
+    it (a bf16 GEMM ran at 10 GFLOP/s against fp32's 50 on an AVX-512 Xeon without them)."""
+    return any(f in flags for f in ("avx512_bf16", "amx_bf16"))
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--budget", type=float, default=840.0, help="seconds for everything (840)")
+    p.add_argument("--budget", type=float, default=600.0, help="seconds for everything (600)")
     p.add_argument("--batch", type=int, default=8, help="training-iteration batch (8)")
     p.add_argument("--batches", default="8,32,64", help="forward + backward batches (8,32,64)")
     p.add_argument("--iters", type=int, default=5, help="timed iterations per runner (5)")
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--compile", action="store_true", help="also time torch.compile (~5 min cold)")
     p.add_argument("--skip-data", action="store_true")
+    p.add_argument("--skip-load", action="store_true", help="no idle-vs-busy training rows")
+    p.add_argument("--bf16", action="store_true",
+                   help="time the bf16 fast paths even on a CPU without native bf16")
     p.add_argument("--quick", action="store_true", help="fewer iterations, tiny memory runs")
     p.add_argument("--out", default=str(RESULTS))
     a = p.parse_args(argv)
+    global _PROVENANCE
+    _PROVENANCE = Provenance(["python", "bench/run.py", *(argv if argv is not None else sys.argv[1:])],
+                             {k: v for k, v in vars(a).items() if k != "out"},
+                             make={"target": "bench", "vars": {"ARGS": " ".join(
+                                 argv if argv is not None else sys.argv[1:])}})
     start = time.perf_counter()
     deadline = start + a.budget
     left = lambda reserve=0.0: deadline - time.perf_counter() - reserve  # noqa: E731
@@ -186,6 +209,9 @@ def main(argv=None) -> int:
                   f"(CPU share {target[key]['_run']['cpu_share']})", flush=True)
         write(res, out)
 
+    # The limit the rest is measured against: large GEMMs on the same threads, fp32 and bf16.
+    step("peak", [str(HERE / "bench_peak.py")] + (["--sizes", "2048", "--reps", "1"]
+                                                  if a.quick else []), 90, 480)
     # Forward + backward with peak memory, ours and hand-written, one fresh process each.
     res["steps"] = {}
     for b in [int(v) for v in a.batches.split(",") if v]:
@@ -197,6 +223,11 @@ def main(argv=None) -> int:
     train_cmd = [bt, "--baseline", "--batch", str(a.batch), "--iters", str(iters), "--warmup",
                  str(warm)]
     step("train", train_cmd, 260, 240)
+    if a.skip_load:
+        res["load"] = {"status": "skipped (--skip-load)"}
+    else:
+        step("load", [str(HERE / "bench_load.py")] + (["--small-iters", "10", "--full-iters", "2"]
+                                                      if a.quick else []), 300, 150)
     step("infer", [str(HERE / "bench_infer.py")] + (["--frames", "10", "--warmup", "2"]
                                                      if a.quick else []), 150, 200)
     step("layers", [str(HERE / "bench_layers.py"), "--batch", "8" if a.quick else "64",
@@ -214,7 +245,14 @@ def main(argv=None) -> int:
             if a.quick:
                 args += ["--images", "64", "--iters", "5"]
             step("data", args, 150, 60, jf)
-    step("fastpaths", [bt, "--variants", "channels_last,bf16,channels_last_bf16", "--batch",
+    variants = ["channels_last", "channels_last_torch_lrn"]
+    if a.bf16 or native_bf16(res["machine"]["cpu_flags"]):
+        variants += ["bf16", "channels_last_bf16", "channels_last_bf16_torch_lrn"]
+    else:
+        res["bf16_skipped"] = ("this CPU has no native bf16 (avx512_bf16 / amx_bf16 absent: torch "
+                               "emulates bf16 products); the bf16 fast paths are not timed "
+                               "(make bench ARGS=--bf16 times them anyway)")
+    step("fastpaths", [bt, "--variants", ",".join(variants), "--batch",
                        str(a.batch), "--iters", str(max(2, iters - 2)), "--warmup", "1"], 200, 0)
     if a.compile:
         step("compile", [bt, "--variants", "compile", "--batch", str(a.batch), "--iters",

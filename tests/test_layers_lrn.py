@@ -57,3 +57,37 @@ def test_lrn_within_channel_ignores_k():
     sq = F.pad(x * x, (1, 1, 1, 1))
     s = sum(sq[:, :, i:i + 5, j:j + 5] for i in range(3) for j in range(3)) / 9
     torch.testing.assert_close(net.layer_dict["l"].double()(x), x * (1 + 0.5 * s) ** -0.75)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_lrn_fast_path_bottoms_run_the_compiled_loops_and_keep_their_format(dtype, monkeypatch):
+    """A channels-last (and bf16) bottom, as the fast paths give it: the compiled loops in float32
+    NCHW inside, the top and the bottom's diff back in the bottom's dtype and memory format, equal
+    to the torch formulation on the same bottom up to the dtype's rounding."""
+    from posenet_euler.layers import normalization_lrn as mod
+
+    shape = (2, 12, 5, 7)
+    param = "lrn_param { local_size: 5 alpha: 0.3 beta: 0.75 k: 1.5 }"
+    g = torch.Generator().manual_seed(7)
+    x = (torch.randn(shape, generator=g) * 2).to(dtype).contiguous(
+        memory_format=torch.channels_last)
+    dy = torch.randn(shape, generator=g).to(dtype).contiguous(memory_format=torch.channels_last)
+    calls = []
+    monkeypatch.setattr(mod._CaffeLRNConverted, "forward", staticmethod(
+        lambda ctx, *a, f=mod._CaffeLRNConverted.forward: calls.append(1) or f(ctx, *a)))
+    res = []
+    for compiled in (True, False):
+        layer = one_layer(shape, "LRN", param).layer_dict["l"]
+        layer.use_compiled_kernels = compiled
+        xi = x.clone().requires_grad_(True)
+        y = layer(xi)
+        y.backward(dy)
+        assert y.dtype == dtype and xi.grad.dtype == dtype
+        if compiled:
+            assert y.is_contiguous(memory_format=torch.channels_last) and not y.is_contiguous()
+            assert xi.grad.is_contiguous(memory_format=torch.channels_last)
+        res.append((y.detach().float(), xi.grad.float()))
+    assert calls == [1]
+    tol = dict(rtol=1e-5, atol=1e-6) if dtype == torch.float32 else dict(rtol=1.6e-2, atol=1e-2)
+    torch.testing.assert_close(res[0][0], res[1][0], **tol)
+    torch.testing.assert_close(res[0][1], res[1][1], **tol)

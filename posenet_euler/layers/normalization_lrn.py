@@ -86,6 +86,36 @@ class _CrossChannelLRN(torch.autograd.Function):
 _BLOCK = 512        # pixels per work item: the loops' rings (2 x local_size rows) stay in L1
 
 
+def _lrn_fwd(x, size: int, alpha: float, beta: float, k: float):
+    """(scale, top) of Caffe's CrossChannelForward_cpu on the compiled loops; ``x`` NCHW."""
+    n, c = x.shape[:2]
+    npix = x.numel() // max(1, n * c)
+    blk = min(_BLOCK, max(1, npix))
+    items = n * (-(-npix // blk))
+    scale, y = torch.empty_like(x), torch.empty_like(x)
+    t = compiled.typed
+    compiled.split(compiled.kernels()["lrn_fwd"], items, x.numel() * size,
+                   x.detach().view(n, c, npix).numpy(), scale.view(n, c, npix).numpy(),
+                   y.view(n, c, npix).numpy(), size, t(x, alpha / size), t(x, k),
+                   t(x, beta), t(x, 1.0), blk)
+    return scale, y, (size, 2.0 * alpha * beta / size, beta, blk, items)
+
+
+def _lrn_bwd(x, scale, dy, args):
+    """Caffe's CrossChannelBackward_cpu on the compiled loops; all NCHW, one dtype."""
+    size, coeff, beta, blk, items = args
+    n, c = x.shape[:2]
+    npix = x.numel() // max(1, n * c)
+    dy = dy.contiguous()
+    dx = torch.empty_like(x)
+    t = compiled.typed
+    compiled.split(compiled.kernels()["lrn_bwd"], items, x.numel() * size,
+                   x.view(n, c, npix).numpy(), scale.view(n, c, npix).numpy(),
+                   dy.view(n, c, npix).numpy(), dx.view(n, c, npix).numpy(), size,
+                   t(x, coeff), t(x, beta), t(x, 1.0), blk)
+    return dx
+
+
 class _CaffeLRN(torch.autograd.Function):
     """ACROSS_CHANNELS on the compiled loops (:mod:`.compiled`): Caffe's running sums; the
     node keeps the bottom (which its producer keeps anyway) and ``scale``, as Caffe keeps
@@ -93,35 +123,48 @@ class _CaffeLRN(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, size: int, alpha: float, beta: float, k: float):
-        n, c = x.shape[:2]
-        npix = x.numel() // max(1, n * c)
-        blk = min(_BLOCK, max(1, npix))
-        items = n * (-(-npix // blk))
-        scale, y = torch.empty_like(x), torch.empty_like(x)
-        t = compiled.typed
-        compiled.split(compiled.kernels()["lrn_fwd"], items, x.numel() * size,
-                          x.detach().view(n, c, npix).numpy(), scale.view(n, c, npix).numpy(),
-                          y.view(n, c, npix).numpy(), size, t(x, alpha / size), t(x, k),
-                          t(x, beta), t(x, 1.0), blk)
+        scale, y, ctx.args = _lrn_fwd(x, size, alpha, beta, k)
         ctx.save_for_backward(x, scale)
-        ctx.args = (size, 2.0 * alpha * beta / size, beta, blk, items)
         return y
 
     @staticmethod
     @once_differentiable
     def backward(ctx, dy):
         x, scale = ctx.saved_tensors
-        size, coeff, beta, blk, items = ctx.args
-        n, c = x.shape[:2]
-        npix = x.numel() // max(1, n * c)
-        dy = dy.contiguous()
-        dx = torch.empty_like(x)
-        t = compiled.typed
-        compiled.split(compiled.kernels()["lrn_bwd"], items, x.numel() * size,
-                          x.view(n, c, npix).numpy(), scale.view(n, c, npix).numpy(),
-                          dy.view(n, c, npix).numpy(), dx.view(n, c, npix).numpy(), size,
-                          t(x, coeff), t(x, beta), t(x, 1.0), blk)
-        return dx, None, None, None, None
+        return _lrn_bwd(x, scale, dy, ctx.args), None, None, None, None
+
+
+class _CaffeLRNConverted(torch.autograd.Function):
+    """The compiled loops for a channels-last or bf16/fp16 bottom (the fast paths): float32 NCHW
+    inside (as the torch formulation computes in float32 too), the top and the bottom's diff
+    back in the bottom's dtype and memory format. The torch formulation on a channels-last
+    bottom (a CxC band convolution, then five elementwise passes) took 268 + 304 ms forward +
+    backward for 8x64x112x112 -> pooled 56x56 against 32 + 32 ms here, same run (issue 26)."""
+
+    @staticmethod
+    def forward(ctx, x, size: int, alpha: float, beta: float, k: float):
+        fmt = (torch.channels_last if not x.is_contiguous()
+               and x.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format)
+        xf = x.detach().to(torch.float32).contiguous()
+        scale, y, ctx.args = _lrn_fwd(xf, size, alpha, beta, k)
+        ctx.save_for_backward(xf, scale)
+        ctx.fmt, ctx.in_dtype = fmt, x.dtype
+        return y.to(x.dtype).contiguous(memory_format=fmt)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, dy):
+        xf, scale = ctx.saved_tensors
+        dx = _lrn_bwd(xf, scale, dy.to(torch.float32), ctx.args)
+        return (dx.to(ctx.in_dtype).contiguous(memory_format=ctx.fmt), None, None, None, None)
+
+
+def _converted_usable(x: torch.Tensor) -> bool:
+    """A CPU 4-D bottom the compiled loops take once converted: channels-last, or bf16/fp16."""
+    return (x.device.type == "cpu" and x.dim() == 4
+            and x.dtype in (torch.float32, torch.bfloat16, torch.float16)
+            and (x.is_contiguous() or x.is_contiguous(memory_format=torch.channels_last))
+            and not torch.compiler.is_compiling() and compiled.kernels() is not None)
 
 
 def lrn_across_channels(x: torch.Tensor, size: int, alpha: float, beta: float, k: float,
@@ -135,6 +178,9 @@ class LRNLayer(Layer):
     # ACROSS_CHANNELS on the compiled loops where they apply (NCHW float32/64 on the CPU);
     # False keeps the torch formulation (tests compare them).
     use_compiled_kernels = True
+    # ... and a channels-last or bf16/fp16 bottom converted for them (False: the torch formulation
+    # on such bottoms, as before issue 26; make bench times both).
+    convert_for_compiled = True
 
     def setup(self, bottom_shapes):
         lp = self.param.lrn_param
@@ -169,6 +215,8 @@ class LRNLayer(Layer):
         if self.region == ACROSS_CHANNELS:
             if self.use_compiled_kernels and compiled.usable(x):
                 return _CaffeLRN.apply(x, self.size, self.alpha, self.beta, self.k)
+            if self.use_compiled_kernels and self.convert_for_compiled and _converted_usable(x):
+                return _CaffeLRNConverted.apply(x, self.size, self.alpha, self.beta, self.k)
             return _CrossChannelLRN.apply(x, self.size, self.alpha, self.beta, self.k, self.band,
                                           self.band_ones)
         sq = x * x
