@@ -70,14 +70,62 @@ def run(batch: int = 8, iterations: int = 2, top: int = 10, size: int = 224) -> 
     }
 
 
+def audit(net, inputs: dict, fp) -> dict:
+    """Which layers fall out of the fast path's dtype or memory format: one forward under ``fp``
+    with a hook on every layer, recording each top's dtype and, for 4-D tops with more than one
+    pixel, whether it is channels-last. Returns the counts per (type, dtype, format) and the
+    layers whose top left the path (a float32 top under autocast, an NCHW top under
+    channels_last)."""
+    from collections import Counter
+
+    want = fp.amp_dtype
+    seen, out_of_path, hooks = Counter(), [], []
+
+    def fmt(t):
+        if t.dim() == 4 and t.shape[2] * t.shape[3] > 1:
+            return "channels_last" if (t.is_contiguous(memory_format=torch.channels_last)
+                                       and not t.is_contiguous()) else "NCHW"
+        return "-"
+
+    for name, layer in zip(net.layer_names, net.layers):
+        def hook(mod, args, out, name=name):
+            for t in (out if isinstance(out, (tuple, list)) else (out,)):
+                if not torch.is_tensor(t) or t.dim() == 0:
+                    continue
+                f, d = fmt(t), str(t.dtype).replace("torch.", "")
+                seen[(mod.TYPE, d, f)] += 1
+                if (fp.channels_last and f == "NCHW") or (want is not None and t.dtype != want
+                                                          and "Loss" not in mod.TYPE):
+                    out_of_path.append({"layer": name, "type": mod.TYPE, "dtype": d, "format": f})
+        hooks.append(layer.register_forward_hook(hook))
+    try:
+        run = fp.apply(net)
+        with torch.no_grad(), fp.autocast():
+            run(**fp.inputs(inputs))
+    finally:
+        for h in hooks:
+            h.remove()
+    return {"path": fp.describe(), "tops": [{"type": t, "dtype": d, "format": f, "count": n}
+                                            for (t, d, f), n in sorted(seen.items())],
+            "out_of_path": out_of_path}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--iterations", type=int, default=2)
     p.add_argument("--top", type=int, default=10)
+    p.add_argument("--audit", action="store_true",
+                   help="also list the layers that leave the channels-last + bf16 fast path")
     a = p.parse_args(argv)
     keep_freed_memory()   # as the posenet-euler command does
-    print(json.dumps(run(a.batch, a.iterations, a.top)))
+    res = run(a.batch, a.iterations, a.top)
+    if a.audit:
+        from posenet_euler.fastpath import FastPath
+        net = Net(netdefs.input_net(1), phase="TRAIN")
+        x = {"data": torch.randn(1, 3, 224, 224) * 60.0, "label": torch.randn(1, 6)}
+        res["fast_path_audit"] = audit(net, x, FastPath(channels_last=True, amp="bf16"))
+    print(json.dumps(res))
     return 0
 
 

@@ -39,6 +39,8 @@ from posenet_euler.results import load_now  # noqa: E402
 
 POLICIES = {"default": {}, "omp1": {"OMP_NUM_THREADS": "1"},
             "torch": {"POSENET_EULER_THREADS": "torch"}}
+LABELS = {"small": "posenet_euler_small, batch 64, 64x64 crops",
+          "full": "full PoseNet-Euler GoogLeNet, batch 8, 224 crops"}
 THREADS_LINE = re.compile(r"Threads: .*")
 GLOG_TIME = re.compile(r"^[IWEF]\d{4} (\d\d):(\d\d):(\d\d\.\d+) .*?\] (.*)$", re.M)
 
@@ -101,14 +103,28 @@ def solver_file(root: Path, workload: str, lmdb: Path) -> Path:
     return path
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGKILL when this process dies (Linux PR_SET_PDEATHSIG), so a
+    caller's timeout that kills this script never leaves a busy process or a training behind."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGKILL))   # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 class Hogs:
-    """``n`` busy processes (``yes > /dev/null``), started on entry and killed on exit."""
+    """``n`` busy processes (``yes > /dev/null``), started on entry and killed on exit (and with
+    this process, whatever ends it)."""
 
     def __init__(self, n: int = 2):
         self.n, self.procs = n, []
 
     def __enter__(self):
-        self.procs = [subprocess.Popen(["yes"], stdout=subprocess.DEVNULL) for _ in range(self.n)]
+        self.procs = [subprocess.Popen(["yes"], stdout=subprocess.DEVNULL,
+                                       preexec_fn=_die_with_parent) for _ in range(self.n)]
         time.sleep(0.2)
         return self
 
@@ -130,7 +146,8 @@ def train_once(solver: Path, iters: int, extra_env: dict, timeout: float) -> dic
     try:
         out = subprocess.run([sys.executable, "-m", "posenet_euler", "train", "--solver",
                               str(solver), "--iterations", str(iters), "--progress_seconds", "0"],
-                             capture_output=True, text=True, env=env, cwd=REPO, timeout=timeout)
+                             capture_output=True, text=True, env=env, cwd=REPO, timeout=timeout,
+                             preexec_fn=_die_with_parent)
     except subprocess.TimeoutExpired:
         return {"status": f"timed out after {timeout:.0f} s", "load_start": load0}
     wall = time.perf_counter() - t0
@@ -143,9 +160,18 @@ def train_once(solver: Path, iters: int, extra_env: dict, timeout: float) -> dic
             "threads_line": line.group(0) if line else None}
 
 
+def _save(res: dict, path: str | None) -> None:
+    if path:
+        tmp = Path(path).with_suffix(".tmp")
+        tmp.write_text(json.dumps(res) + "\n")
+        os.replace(tmp, path)
+
+
 def run(small_iters: int = 60, full_iters: int = 6, policies=("default", "omp1", "torch"),
         hogs: int = 2, timeout: float = 120.0, workloads=("small", "full"),
-        full_policies=("default", "omp1")) -> dict:
+        full_policies=("default", "omp1"), json_path: str | None = None) -> dict:
+    """Every run in turn; the figures so far are rewritten to ``json_path`` after each pair, so a
+    caller that stops this process early keeps them."""
     res = {"hogs": hogs, "hog_command": "yes > /dev/null", "cpus": os.cpu_count(),
            "iterations": {"small": small_iters, "full": full_iters}, "workloads": {}}
     with tempfile.TemporaryDirectory() as tmp:
@@ -163,13 +189,11 @@ def run(small_iters: int = 60, full_iters: int = 6, policies=("default", "omp1",
                 if idle.get("train_s") and loaded.get("train_s"):
                     row["kept"] = round(idle["train_s"] / loaded["train_s"], 3)
                 rows[pol] = row
+                res["workloads"][wl] = {"iterations": iters, "policies": rows, "label": LABELS[wl]}
+                _save(res, json_path)
                 print(f"[bench_load] {wl} {pol}: training idle {idle.get('train_s')} s, loaded "
                       f"{loaded.get('train_s')} s, kept {row.get('kept')}", file=sys.stderr,
                       flush=True)
-            res["workloads"][wl] = {"iterations": iters, "policies": rows,
-                                    "label": ("posenet_euler_small, batch 64, 64x64 crops"
-                                              if wl == "small" else
-                                              "full PoseNet-Euler GoogLeNet, batch 8, 224 crops")}
     return res
 
 
@@ -181,13 +205,16 @@ def main(argv=None) -> int:
     p.add_argument("--workloads", default="small,full")
     p.add_argument("--hogs", type=int, default=2)
     p.add_argument("--timeout", type=float, default=120.0, help="seconds per training command")
+    p.add_argument("--json", help="also write the figures here (after every run)")
     a = p.parse_args(argv)
     pols = [v for v in a.policies.split(",") if v]
     bad = [v for v in pols if v not in POLICIES]
     if bad:
         p.error(f"unknown policies {bad}: {', '.join(POLICIES)}")
-    print(json.dumps(run(a.small_iters, a.full_iters, pols, a.hogs, a.timeout,
-                         [w for w in a.workloads.split(",") if w])))
+    res = run(a.small_iters, a.full_iters, pols, a.hogs, a.timeout,
+              [w for w in a.workloads.split(",") if w], json_path=a.json)
+    _save(res, a.json)
+    print(json.dumps(res))
     return 0
 
 

@@ -134,6 +134,9 @@ def part(cmd: list[str], timeout: float, json_file: Path | None = None) -> dict:
             meta = {"status": "ok", **figures}
     except subprocess.TimeoutExpired:
         meta = {"status": f"timed out after {timeout:.0f} s (budget)"}
+        if json_file is not None and json_file.is_file():     # what it measured before that
+            meta = {**json.loads(json_file.read_text()),
+                    "status": f"partial: timed out after {timeout:.0f} s (budget)"}
     except ValueError as exc:
         meta = {"status": f"failed: {exc}", "stdout_tail": out.stdout[-1500:]}
     wall = time.perf_counter() - t0
@@ -176,8 +179,9 @@ def main(argv=None) -> int:
     global _PROVENANCE
     _PROVENANCE = Provenance(["python", "bench/run.py", *(argv if argv is not None else sys.argv[1:])],
                              {k: v for k, v in vars(a).items() if k != "out"},
-                             make={"target": "bench", "vars": {"ARGS": " ".join(
-                                 argv if argv is not None else sys.argv[1:])}})
+                             make=({"target": "bench", "vars": {"ARGS": " ".join(
+                                 argv if argv is not None else sys.argv[1:])}}
+                                 if os.environ.get("MAKELEVEL") else None))
     start = time.perf_counter()
     deadline = start + a.budget
     left = lambda reserve=0.0: deadline - time.perf_counter() - reserve  # noqa: E731
@@ -226,12 +230,14 @@ def main(argv=None) -> int:
     if a.skip_load:
         res["load"] = {"status": "skipped (--skip-load)"}
     else:
-        step("load", [str(HERE / "bench_load.py")] + (["--small-iters", "10", "--full-iters", "2"]
-                                                      if a.quick else []), 300, 150)
+        with tempfile.TemporaryDirectory() as tmp:
+            jf = Path(tmp) / "load.json"
+            step("load", [str(HERE / "bench_load.py"), "--json", str(jf)]
+                 + (["--small-iters", "10", "--full-iters", "2"] if a.quick else []), 300, 150, jf)
     step("infer", [str(HERE / "bench_infer.py")] + (["--frames", "10", "--warmup", "2"]
                                                      if a.quick else []), 150, 200)
     step("layers", [str(HERE / "bench_layers.py"), "--batch", "8" if a.quick else "64",
-                    "--iterations", "1"], 150, 170)
+                    "--iterations", "1", "--audit"], 150, 170)
     step("startup", [str(HERE / "bench_startup.py"), "--batch", str(a.batch)], 120, 150)
     frames = "100,400" if a.quick else "1000,4000"
     step("memory", [str(HERE / "bench_memory.py"), "--frames", frames], 120, 120)

@@ -295,7 +295,10 @@ def test_skip_batches_resumes_exactly(small):
 
 
 def test_default_workers_share_the_cores_between_local_ranks(monkeypatch):
-    monkeypatch.setattr(os, "cpu_count", lambda: 8)
+    from posenet_euler import threads
+
+    monkeypatch.setattr(threads, "available_cores", lambda *a, **k: 8)   # the affinity's cores
+    monkeypatch.setattr(threads, "_current", None)
     monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
     assert default_workers() == 8
     for local, want in (("2", 4), ("3", 2), ("16", 1), ("not a number", 8)):
@@ -316,3 +319,11 @@ def test_prefetcher_close_wait_lets_running_batches_finish():
     assert pf.get() == 0
     pf.close(wait=True)
     assert len(started) >= 2 and sorted(finished) == sorted(started)
+
+
+def test_default_workers_follow_the_commands_thread_policy(monkeypatch):
+    from posenet_euler import threads
+
+    monkeypatch.setattr(threads, "_current", threads.choose(2, 2.0, {}, "small"))
+    assert default_workers() == 1          # one intra-op thread on a busy machine: one prefetch
+
