@@ -17,9 +17,11 @@ parallel regions), 21.0 s with OMP_NUM_THREADS=1 and 23.3 s with OMP_WAIT_POLICY
 * the data prefetch threads are counted in the same budget: as many as intra-op threads.
 
 ``OMP_NUM_THREADS`` or ``--threads`` (``POSENET_EULER_THREADS``) always win;
-``POSENET_EULER_THREADS=torch`` leaves torch's own defaults (all cores, the runtime's spinning). :func:`choose` is the
-pure rule (tests/test_threads.py); :func:`prepare_environment` runs where the command starts,
-:func:`configure` once the net is known; the log says what was chosen in one line.
+``POSENET_EULER_THREADS=torch`` leaves torch's own defaults (all cores, the runtime's spinning).
+:func:`choose` is the pure rule (tests/test_threads.py); :func:`prepare_environment` runs where
+the command starts (cli.py, before any command imports torch), :func:`configure_for_net` once
+the net is known; the log says what was chosen in one line. ``make bench`` measures the policy
+idle and beside two busy processes (bench/bench_load.py).
 """
 from __future__ import annotations
 

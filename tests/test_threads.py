@@ -98,3 +98,21 @@ def test_configure_for_net_only_when_the_command_manages_threads(monkeypatch):
         threads.manage(None, off=True)
         threads._current = None
         torch.set_num_threads(n)
+
+
+def test_the_command_sets_the_wait_policy_before_torch_loads():
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OMP_WAIT_POLICY", "KMP_BLOCKTIME", threads.ENV_THREADS)}
+    code = ("import sys, os; import posenet_euler.cli; "
+            "print(os.environ['OMP_WAIT_POLICY'], os.environ['KMP_BLOCKTIME'])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         timeout=120)
+    assert out.stdout.split() == ["PASSIVE", "0"], out.stderr
+    env["OMP_WAIT_POLICY"] = "ACTIVE"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         timeout=120)
+    assert out.stdout.split() == ["ACTIVE", "0"], out.stderr
