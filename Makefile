@@ -12,7 +12,7 @@
 #   make sweep              β / w2 sensitivity of both losses (small nets)
 #   make baselines TRAINVAL=DIR   mean pose, oracle, Euler statistics of PoseNet's 7-Scenes splits
 #   make table1-proxy TRAINVAL=DIR  Table 1 proxy: synthetic room along the real trajectories
-#   make bench [ARGS=--compile]  benchmarks -> bench/results.json (~4 min on 2 cores)
+#   make bench [ARGS=--compile]  benchmarks -> bench/results.json (budget 10 min on 2 cores)
 # ITERS overrides the solver's max_iter (the paper nets: 30000). CPU cost measured on 2 cores
 # (experiments/solver_readings.md): a full GoogLeNet paper net at batch 64 ~6.1 s/iteration
 # (30000 ~ 51 h); the small nets ~0.06 s/iteration (30000 ~ 30 min). No GPU figure measured here.
