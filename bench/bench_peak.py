@@ -3,7 +3,8 @@ float32 and bfloat16, and the operations one forward + backward of the full net 
 
 The rest of ``make bench`` divides by these: a fraction of the GEMM rate says how far a figure is
 from the limit of the same cores in the same run. Each size is timed ``reps`` times after one
-warm-up; the best rate of all sizes is the peak. The net's operations are
+warm-up; the best rate of all sizes is the peak (a size that would overrun the part's budget at
+the rate of the smaller ones is not timed: null). The net's operations are
 :mod:`posenet_euler.flops`'s closed forms (linear in the batch: given per image).
 
 ``python bench/bench_peak.py [--sizes 2048,4096,6144] [--reps 2]`` prints one JSON object.
@@ -31,8 +32,14 @@ from posenet_euler.results import load_now  # noqa: E402
 def gemm_rates(sizes=(2048, 4096, 6144), reps: int = 2, dtype=torch.float32,
                budget_s: float = 30.0) -> dict:
     """GFLOP/s of ``a @ b`` per size (best of ``reps``), within ``budget_s``."""
-    out, t_start = {}, time.perf_counter()
+    out, t_start, rate = {}, time.perf_counter(), None
     for n in sizes:
+        # Skip a size whose warm-up + reps would overrun the budget at the rate seen so far (an
+        # emulated bf16 GEMM of 6144 runs ~45 s a call).
+        if rate and 2.0 * n ** 3 * (reps + 1) / (rate * 1e9) > budget_s - (time.perf_counter()
+                                                                         - t_start):
+            out[str(n)] = None
+            continue
         a = torch.randn(n, n).to(dtype)
         b = torch.randn(n, n).to(dtype)
         a @ b                                   # warm-up (oneDNN / MKL picks its kernel)
@@ -43,8 +50,7 @@ def gemm_rates(sizes=(2048, 4096, 6144), reps: int = 2, dtype=torch.float32,
             dt = time.perf_counter() - t0
             best = max(best, 2.0 * n ** 3 / dt / 1e9)
         out[str(n)] = round(best, 1)
-        if time.perf_counter() - t_start > budget_s:
-            break
+        rate = best
     return out
 
 
@@ -69,12 +75,14 @@ def net_operations(size: int = 224) -> dict:
 
 
 def run(sizes=(2048, 4096, 6144), reps: int = 2) -> dict:
+    """Both dtypes; a size that would overrun its budget is recorded as None (not timed)."""
     load0 = load_now()
     fp32 = gemm_rates(sizes, reps, torch.float32)
-    bf16 = gemm_rates(sizes, reps, torch.bfloat16)
+    bf16 = gemm_rates(sizes, reps, torch.bfloat16, budget_s=20.0)
+    best = lambda d: max(v for v in d.values() if v is not None)  # noqa: E731
     return {"threads": torch.get_num_threads(), "sizes": list(sizes), "reps": reps,
             "gemm_fp32_gflops": fp32, "gemm_bf16_gflops": bf16,
-            "peak_fp32_gflops": max(fp32.values()), "peak_bf16_gflops": max(bf16.values()),
+            "peak_fp32_gflops": best(fp32), "peak_bf16_gflops": best(bf16),
             "net": net_operations(), "load_start": load0, "load_end": load_now()}
 
 

@@ -284,7 +284,9 @@ def _peak_md(res: dict, lim: dict) -> list[str]:
         return [f"GEMM peak: {peak.get('status', 'not run')}."]
     net = peak.get("net", {})
     return [f"The limit, measured in the same run: the best of square GEMMs "
-            f"({', '.join(map(str, peak['sizes']))}) on the same {peak['threads']} threads, "
+            f"({', '.join(map(str, peak['sizes']))}; bf16 timed at "
+            f"{', '.join(k for k, v in peak.get('gemm_bf16_gflops', {}).items() if v) or '-'}) "
+            f"on the same {peak['threads']} threads, "
             f"fp32 {peak['peak_fp32_gflops']:,.1f} GFLOP/s, bf16 {peak['peak_bf16_gflops']:,.1f} "
             f"GFLOP/s (load {peak.get('load_start')}–{peak.get('load_end')}). One training pass "
             f"of the full net is {net.get('forward_gflop_per_image')} GFLOP forward + "
