@@ -240,7 +240,8 @@ def _provenance(res: dict) -> str:
             f"({', '.join(m.get('cpu_flags') or []) or 'no AVX-512'}), torch {m.get('torch')} "
             f"({m.get('torch_threads')} threads); 1-minute load {load.get('start')} at the start, "
             f"{load.get('end')} at the end (each part's own load is in bench/results.json). "
-            "Every ratio is between two figures of this run.")
+            "Every ratio is between two figures of this run."
+            + (f" **Warning:** {res['warning']}." if res.get("warning") else ""))
 
 
 def _steps_md(res: dict, lim: dict) -> list[str]:
