@@ -14,7 +14,7 @@
 #   make table1-proxy TRAINVAL=DIR  Table 1 proxy: synthetic room along the real trajectories
 #   make export MODEL=posenet_euler WEIGHTS=w.caffemodel ONNX=out.onnx [LMDB=data/lmdb/fire]
 #                           deploy net + weights -> ONNX (MODEL: a caffe_models name or a prototxt)
-#   make bench [ARGS=--compile]  benchmarks -> bench/results.json (~4 min on 2 cores)
+#   make bench [ARGS=--compile]  benchmarks -> bench/results.json (budget 10 min on 2 cores)
 # ITERS overrides the solver's max_iter (the paper nets: 30000). CPU cost measured on 2 cores
 # (experiments/solver_readings.md): a full GoogLeNet paper net at batch 64 ~6.1 s/iteration
 # (30000 ~ 51 h); the small nets ~0.06 s/iteration (30000 ~ 30 min). No GPU figure measured here.
@@ -33,7 +33,8 @@ GPU      ?=
 ITERS    ?=
 RESUME   ?=
 REPRODUCE ?=
-JOBS     ?= 2
+# pytest-xdist workers: the cores this process may use (affinity), each worker one torch thread.
+JOBS     ?= $(shell $(PYTHON) -c 'import os; print(len(os.sched_getaffinity(0)))' 2>/dev/null || echo 2)
 DATA     ?= data
 RUNS     ?= runs
 # β of PoseNet's quaternion loss per scene (caffe_models/README.md: none is published per scene;
