@@ -14,8 +14,7 @@ from __future__ import annotations
 import itertools
 import os
 import re
-import shutil
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -222,84 +221,6 @@ def clean_stale_matching(folder: str | os.PathLike, pattern: re.Pattern) -> list
     return removed
 
 
-# -- folders built whole (LMDB builds, renders) ----------------------------------------------------
-_FOLDER_TAG = re.compile(r"^(?P<name>.+)\.(?P<tag>tmp|old)-(?P<pid>\d+)$")
-
-
-def temp_folder(target: str | os.PathLike) -> Path:
-    """``<target>.tmp-<pid>``: where a folder is built before :func:`replace_folder`."""
-    target = Path(target)
-    return target.with_name(f"{target.name}.tmp-{os.getpid()}")
-
-
-def clean_stale_folders(target: str | os.PathLike,
-                        recognise: Callable[[Path], bool] | None = None) -> list[Path]:
-    """Remove ``<target>.tmp-<pid>`` / ``.old-<pid>`` folders of builds whose process is gone, and,
-    with ``recognise``, those of other targets in the same folder that it recognises as builds of
-    the same kind.  A build killed between the two renames of :func:`replace_folder` left no
-    target but a complete ``.tmp-<pid>`` (the new folder; ``.old-<pid>`` the previous one): the
-    swap is finished instead, so nothing complete is lost."""
-    target = Path(target)
-    removed: list[Path] = []
-    if not target.parent.is_dir():
-        return removed
-    stale = []
-    for p in target.parent.iterdir():
-        m = _FOLDER_TAG.match(p.name)
-        if not m or not p.is_dir():
-            continue
-        pid = int(m.group("pid"))
-        if pid != os.getpid() and pid_alive(pid):
-            continue
-        if m.group("name") == target.name or (recognise is not None and recognise(p)):
-            stale.append((m.group("name"), m.group("tag"), pid, p))
-    stale.sort(key=lambda e: e[1] != "tmp")       # a complete new folder first, then the old
-    for name, tag, pid, p in stale:
-        goal = target.parent / name
-        if (tag == "old" and not goal.exists()
-                and not (target.parent / f"{name}.tmp-{pid}").is_dir()):
-            os.rename(p, goal)          # killed after moving the old folder away, before the new
-            continue
-        old = target.parent / f"{name}.old-{pid}"
-        if tag == "tmp" and not goal.exists() and old.is_dir():
-            os.rename(p, goal)          # killed between the renames: the new folder is complete
-            shutil.rmtree(old, ignore_errors=True)
-            removed.append(old)
-            continue
-        shutil.rmtree(p, ignore_errors=True)
-        removed.append(p)
-    return removed
-
-
-def holds_only(*patterns: str) -> Callable[[Path], bool]:
-    """A ``recognise`` for :func:`clean_stale_folders`: a folder whose entries all match one of
-    the regular expressions, at least one the first (a build's or a render's own layout)."""
-    regs = [re.compile(p) for p in patterns]
-
-    def recognise(folder: Path) -> bool:
-        try:
-            names = [p.name for p in folder.iterdir()]
-        except OSError:
-            return False
-        return (any(regs[0].fullmatch(n) for n in names)
-                and all(any(r.fullmatch(n) for r in regs) or n.startswith(".") for n in names))
-    return recognise
-
-
-def replace_folder(tmp: str | os.PathLike, target: str | os.PathLike) -> None:
-    """Move a complete ``tmp`` folder onto ``target``: an existing target is swapped out by two
-    renames (target -> ``.old-<pid>``, tmp -> target), so no reader sees half a folder there."""
-    tmp, target = Path(tmp), Path(target)
-    if target.exists():
-        old = target.with_name(f"{target.name}.old-{os.getpid()}")
-        os.rename(target, old)
-        os.rename(tmp, target)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.rename(tmp, target)
-    _fsync_dir(target.parent)
-
-
 def near_candidates(path: str | os.PathLike, source: str | os.PathLike | None,
                     root: str | os.PathLike | None = None) -> list[tuple[Path, str]]:
     """Where a relative path inside a prototxt may be, in the order they are tried, each with a
@@ -335,5 +256,5 @@ def resolve_near(path: str | os.PathLike, source: str | os.PathLike | None,
 
 __all__ = ["OutputError", "atomic_path", "atomic_write", "atomic_group", "clean_stale_temps",
            "clean_stale_matching", "temp_name", "pid_alive", "resolve_near", "near_candidates",
-           "temp_folder", "clean_stale_folders", "holds_only", "replace_folder", "fsync_file",
+           "fsync_file",
            "describe_os_error", "describe_process"]

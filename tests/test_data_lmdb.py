@@ -22,6 +22,7 @@ from posenet_euler.data import lmdb_writer, scenes
 from posenet_euler.data.fixtures import make_7scenes, make_cambridge
 from posenet_euler.data.lmdb_reader import LmdbReader, compute_mean, read_all
 from posenet_euler.errors import DataError
+from posenet_euler.folders import NotOursError
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -242,7 +243,8 @@ def test_unreadable_image_fails_and_keeps_previous_build(tmp_path, seven):
 def test_refuses_to_replace_a_foreign_folder(tmp_path, seven):
     (tmp_path / "home").mkdir()
     (tmp_path / "home" / "notes.txt").write_text("mine")
-    with pytest.raises(DataError, match="not an LMDB output folder"):
+    with pytest.raises(NotOursError, match=r"home: was not made by posenet-euler \(it has no "
+                                           r"folder marker\); .* build into another --out"):
         lmdb_writer.build_scene(scenes.load_scene(str(seven)), tmp_path / "home", _opts())
     assert (tmp_path / "home" / "notes.txt").read_text() == "mine"
 

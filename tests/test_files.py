@@ -95,21 +95,6 @@ def test_exception_inside_atomic_path_removes_the_temporary(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_replace_folder_swaps_whole_and_cleans_stale_builds(tmp_path):
-    target = tmp_path / "lmdb"
-    target.mkdir()
-    (target / "old").write_text("1")
-    stale = tmp_path / f"lmdb.tmp-{_dead_pid()}"
-    stale.mkdir()
-    assert files.clean_stale_folders(target) == [stale]
-    tmp = files.temp_folder(target)
-    tmp.mkdir()
-    (tmp / "new").write_text("2")
-    files.replace_folder(tmp, target)
-    assert [p.name for p in target.iterdir()] == ["new"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["lmdb"]
-
-
 def test_resolve_near_order_and_error(tmp_path, monkeypatch):
     work, model = tmp_path / "work", tmp_path / "model"
     work.mkdir()
@@ -142,29 +127,6 @@ def test_atomic_group_renames_all_or_none(tmp_path):
             raise OSError(errno.ENOSPC, "No space left on device")
     assert (a.read_bytes(), b.read_bytes()) == (b"new a", b"new b")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.caffemodel", "a.solverstate"]
-
-
-def test_clean_stale_folders_finishes_a_killed_swap(tmp_path):
-    dead = _dead_pid()
-    target = tmp_path / "lmdb"
-    (tmp_path / f"lmdb.old-{dead}").mkdir()                 # killed between the two renames
-    new = tmp_path / f"lmdb.tmp-{dead}"
-    new.mkdir()
-    (new / "manifest.json").write_text("{}")
-    files.clean_stale_folders(target)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["lmdb"]
-    assert (target / "manifest.json").is_file()
-
-
-def test_holds_only_recognises_a_layout(tmp_path):
-    seen = files.holds_only(r"seq-\d+", r"TrainSplit\.txt")
-    (tmp_path / "a" / "seq-01").mkdir(parents=True)
-    (tmp_path / "a" / "TrainSplit.txt").write_text("")
-    (tmp_path / "b").mkdir()
-    (tmp_path / "b" / "TrainSplit.txt").write_text("")       # none of the first pattern
-    (tmp_path / "c" / "seq-01").mkdir(parents=True)
-    (tmp_path / "c" / "thesis.tex").write_text("")            # a foreign file
-    assert [seen(tmp_path / n) for n in "abc"] == [True, False, False]
 
 
 def test_describe_process_is_one_line():

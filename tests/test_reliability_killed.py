@@ -13,6 +13,7 @@ import time
 from posenet_euler import get_solver
 from posenet_euler.data import lmdb_writer, scenes
 from posenet_euler.data.fixtures import make_7scenes
+from posenet_euler.folders import make_folder
 from posenet_euler.paper import synth
 
 from reliability_utils import ENV, golden_solver
@@ -56,6 +57,7 @@ def test_killed_lmdb_build_is_removed_by_the_next_build_of_another_scene(tmp_pat
 def test_killed_render_of_another_scene_is_removed_foreign_folders_kept(tmp_path):
     dead = _dead_pid()
     half = tmp_path / f"hall.tmp-{dead}"                   # a render killed half-way
+    make_folder(half, synth.RENDER_KIND)
     (half / "seq-01").mkdir(parents=True)
     (half / "seq-01" / "frame-000000.color.png").write_bytes(b"png")
     (half / "TrainSplit.txt").write_text("sequence1\n")

@@ -7,7 +7,6 @@ from __future__ import annotations
 import errno
 import json
 import os
-import pathlib
 import re
 import resource
 import signal
@@ -21,10 +20,11 @@ import pytest
 from posenet_euler.caffe import caffe_pb2
 from posenet_euler.data import lmdb_writer, scenes
 from posenet_euler.data.fixtures import make_7scenes
-from posenet_euler.data.lmdb_check import check_lmdb
+from posenet_euler.data.lmdb_check import BUILD_KIND, check_lmdb
 from posenet_euler.data.lmdb_reader import LmdbReader
 from posenet_euler.errors import DataError
 from posenet_euler.files import OutputError
+from posenet_euler.folders import make_folder
 
 from reliability_utils import ENV, ROOT, cli_cases, error_line
 
@@ -184,13 +184,13 @@ def test_lmdb_open_in_another_process_is_not_replaced(built):
 def test_read_only_output_is_one_line_and_keeps_the_lmdb(built, monkeypatch):
     scene, out = built
     before = _snapshot(out)
-    real = pathlib.Path.mkdir
+    real = os.mkdir
 
-    def read_only(self, *a, **k):
-        if ".tmp-" in self.name:
-            raise OSError(errno.EROFS, "Read-only file system", str(self))
-        return real(self, *a, **k)
-    monkeypatch.setattr(pathlib.Path, "mkdir", read_only)
+    def read_only(path, *a, **k):
+        if ".tmp-" in os.path.basename(path):
+            raise OSError(errno.EROFS, "Read-only file system", str(path))
+        return real(path, *a, **k)
+    monkeypatch.setattr(os, "mkdir", read_only)
     with pytest.raises(OutputError) as exc:
         lmdb_writer.build_scene(scene, out, _opts(seed=3))
     assert str(exc.value) == (f"{out}: cannot build the LMDB: Read-only file system; the partial "
@@ -225,13 +225,15 @@ def test_builds_killed_earlier_are_cleaned_and_a_killed_swap_is_finished(built, 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
                           capture_output=True, text=True).stdout.strip()
     other = out.parent / f"fire.tmp-{dead}"                   # another scene's killed build
+    make_folder(other, BUILD_KIND)
     (other / "train_lmdb").mkdir(parents=True)
-    foreign = out.parent / f"photos.tmp-{dead}"               # not a build: kept
+    foreign = out.parent / f"photos.tmp-{dead}"               # not a build (no marker): kept
     foreign.mkdir()
     (foreign / "img.png").write_bytes(b"x")
     # A build of 'stairs' killed between its two renames: no target, old and new beside it.
-    (out.parent / f"stairs.old-{dead}").mkdir()
+    make_folder(out.parent / f"stairs.old-{dead}", BUILD_KIND)
     new = out.parent / f"stairs.tmp-{dead}"
+    make_folder(new, BUILD_KIND)
     (new / "train_lmdb").mkdir(parents=True)
     (new / "manifest.json").write_text("{}")
     lmdb_writer.build_scene(scene, out, _opts(seed=1))

@@ -12,6 +12,7 @@ import pytest
 from posenet_euler.paper import synth
 from posenet_euler.commands import synth as synth_cmd
 from posenet_euler.errors import ConfigError, PosenetEulerError
+from posenet_euler.folders import MARKER
 
 SMALL = dict(train_sequences=2, test_sequences=1, frames_per_sequence=3, width=64, height=48)
 
@@ -23,8 +24,9 @@ def _render(out, **kw):
 
 
 def _files(root):
+    # The folder marker holds a random token and the folder's inode by design (posenet_euler.folders).
     return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file()}
+            if p.is_file() and p.name != MARKER}
 
 
 def _headings_deg(T):
@@ -36,7 +38,7 @@ def test_layout_is_exactly_7scenes(tmp_path):
     summary = _render(out, seed=3)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["synthetic"]   # no tmp leftovers
     assert sorted(p.name for p in out.iterdir()) == [
-        "TestSplit.txt", "TrainSplit.txt", "scene.json", "seq-01", "seq-02", "seq-03"]
+        MARKER, "TestSplit.txt", "TrainSplit.txt", "scene.json", "seq-01", "seq-02", "seq-03"]
     assert (out / "TrainSplit.txt").read_text() == "sequence1\nsequence2\n"
     assert (out / "TestSplit.txt").read_text() == "sequence3\n"
     for split in ("TrainSplit.txt", "TestSplit.txt"):

@@ -24,13 +24,15 @@ which ``F_GETLK`` reports with the holder's pid.
 from __future__ import annotations
 
 import fcntl
+import json
 import os
 import stat
 import struct
 from pathlib import Path
 
 from ..errors import DataError, PosenetEulerError
-from ..files import OutputError, describe_os_error, describe_process, holds_only
+from ..files import OutputError, describe_os_error, describe_process
+from ..folders import MARKER, NotOursError, check_replaceable, folder_marker, foreign_entries, is_ours
 
 MAGIC, VERSION = 0xBEEFC0DE, 1
 P_BRANCH, P_LEAF, P_OVERFLOW, P_META, P_LEAF2 = 0x01, 0x02, 0x04, 0x08, 0x20
@@ -202,10 +204,52 @@ def lmdb_holder(folder: str | os.PathLike) -> int | None:
 # -- builds: what lmdb_writer.build_scene refuses, recognises and says ---------------------------
 
 
-# A <name>.tmp-<pid> / .old-<pid> folder holding only what build_scene writes: a build of another
-# scene that a kill -9 left, which the next build removes.
-looks_like_build = holds_only(r"train_lmdb|test_lmdb|manifest\.json", r"mean\.binaryproto",
-                              r"pose_angles\.png", r"(train|test)_frames\.txt")
+BUILD_KIND = "lmdb-build"        # the kind in a build folder's marker (posenet_euler.folders)
+# What build_scene writes in its folder (and an LMDB subfolder holds): anything else there is a
+# user's, which a rebuild would delete, so such a folder is not replaced.
+BUILD_ENTRIES = (r"train_lmdb|test_lmdb", r"manifest\.json", r"mean\.binaryproto",
+                 r"pose_angles\.png", r"(train|test)_frames\.txt",
+                 r"\.(manifest\.json|mean\.binaryproto|pose_angles\.png|(train|test)_frames\.txt)"
+                 r"\.tmp-\d+-\d+")
+LMDB_ENTRIES = (r"data\.mdb", r"lock\.mdb")
+
+
+def refuse_unless_ours(target: Path) -> None:
+    """``--out`` may name an absent or empty folder, or a build this project made (its marker
+    proves it, :mod:`posenet_euler.folders`) that holds nothing but what a build writes; anything
+    else is refused with one line naming it and what to do.  A build without a marker (made by a
+    version before markers, or a copy of a build) is refused too: it cannot be told from a
+    user's backup."""
+    remedy = (f"build into another --out, or remove {target} yourself if it is one you no "
+              f"longer need")
+    if os.path.lexists(target) and not os.path.islink(target) and target.is_dir() \
+            and not is_ours(target, BUILD_KIND) and any(target.iterdir()) \
+            and not (target / MARKER).exists() and not foreign_entries(target, BUILD_ENTRIES):
+        raise NotOursError(f"{target}: an LMDB build without posenet-euler's folder marker (made "
+                           f"by a version before markers, or a copy of a build): it cannot be "
+                           f"told from a backup, so it was left as it is; remove it yourself "
+                           f"(rm -r {target}) and run again, or build into another --out",
+                           target, "LMDB folder")
+    check_replaceable(target, BUILD_KIND, "LMDB folders", remedy)
+    if not is_ours(target, BUILD_KIND):
+        return
+    extra = foreign_entries(target, BUILD_ENTRIES) + [
+        f"{sub}/{n}" for sub in ("train_lmdb", "test_lmdb") if (target / sub).is_dir()
+        for n in foreign_entries(target / sub, LMDB_ENTRIES)]
+    if extra:
+        raise NotOursError(f"{target}: a build folder that also holds {', '.join(extra[:5])}"
+                           f"{' …' if len(extra) > 5 else ''}, which no build writes; a rebuild "
+                           f"would delete them, so nothing was changed; move them out of "
+                           f"{target} or build into another --out", target, "LMDB folder")
+    token = folder_marker(target, BUILD_KIND)["token"]
+    try:
+        recorded = json.loads((target / "manifest.json").read_text()).get("folder_token", token)
+    except (OSError, ValueError, AttributeError):
+        recorded = token
+    if recorded != token:
+        raise NotOursError(f"{target}: its folder marker's token does not match the one its "
+                           f"manifest.json records (a forged or mixed-up marker); it was left as "
+                           f"it is; {remedy}", target, "LMDB folder")
 
 
 def refuse_if_in_use(target: Path) -> None:
@@ -224,6 +268,8 @@ def build_error(target: Path, exc: BaseException) -> BaseException:
     reason, and that the earlier LMDBs are still there.  Any other exception comes back as is."""
     import lmdb
 
+    if isinstance(exc, NotOursError):
+        return exc
     if not (isinstance(exc, OutputError) or (isinstance(exc, (OSError, lmdb.Error))
                                              and not isinstance(exc, PosenetEulerError))):
         return exc
@@ -234,4 +280,4 @@ def build_error(target: Path, exc: BaseException) -> BaseException:
     return OutputError(f"{target}: cannot build the LMDB: {reason}; the partial build was "
                        f"removed and {kept}", target, "LMDB", reason)
 
-__all__ = ["check_lmdb", "lmdb_holder", "refuse_if_in_use", "looks_like_build", "build_error"]
+__all__ = ["check_lmdb", "lmdb_holder", "refuse_if_in_use", "refuse_unless_ours", "BUILD_KIND", "build_error"]

@@ -35,8 +35,9 @@ from ..pose.conventions import EulerConvention, for_dataset
 from ..errors import ConfigError, DataError
 from ..pose.report import format_report, plot_histograms, pose_report
 from . import labels as _labels
-from ..files import atomic_write, clean_stale_folders, replace_folder, temp_folder
-from .lmdb_check import build_error, looks_like_build, refuse_if_in_use
+from ..files import atomic_write
+from ..folders import clean_stale_folders, is_ours, make_folder, replace_folder, temp_folder
+from .lmdb_check import BUILD_KIND, build_error, refuse_if_in_use, refuse_unless_ours
 from .manifest import DEFAULT_RESIZE, Manifest, parse_resize, read_frames_txt, resize_text
 from .lmdb_pool import close_pool, make_pool
 from .progress import Progress
@@ -260,19 +261,6 @@ def mean_blob(mean: np.ndarray) -> caffe_pb2.BlobProto:
     return b
 
 
-OUTPUT_MARKERS = {"manifest.json", "train_lmdb", "test_lmdb"}
-
-
-def looks_like_output(target: Path) -> bool:
-    """An absent or empty folder, or one that holds what a build writes: safe to replace."""
-    if not target.exists():
-        return True
-    if not target.is_dir():
-        return False
-    names = {p.name for p in target.iterdir()}
-    return not names or bool(names & OUTPUT_MARKERS)
-
-
 def write_mean(path, mean: np.ndarray) -> None:
     atomic_write(path, mean_blob(mean).SerializeToString(), what="mean image")
 
@@ -314,17 +302,15 @@ def build_layouts(scene: Scene, outs: dict, opts: BuildOptions | None = None,
     if len(set(layouts)) != len(layouts) or len({t.resolve() for t in targets}) != len(targets):
         raise ConfigError(f"one folder per label layout, each layout once: {dict(outs)}")
     for target in targets:
-        if not looks_like_output(target):
-            raise DataError(f"{target}: exists and is not an LMDB output folder (no manifest.json, "
-                            f"train_lmdb or test_lmdb); refusing to replace it")
+        refuse_unless_ours(target)
         refuse_if_in_use(target)
-    tmps, pool, conv = [], None, opts.convention(scene.kind)
+    tmps, tokens, pool, conv = [], [], None, opts.convention(scene.kind)
     try:
         for target in targets:
             target.parent.mkdir(parents=True, exist_ok=True)
-            clean_stale_folders(target, recognise=looks_like_build)
+            clean_stale_folders(target, BUILD_KIND)
             tmps.append(temp_folder(target))
-            tmps[-1].mkdir()
+            tokens.append(make_folder(tmps[-1], BUILD_KIND))
         reports, angles = pose_reports(scene, conv)
         n_chunks = sum(-(-len(f) // opts.chunk) for f in scene.frames.values())
         if n_chunks > 2:          # a pool costs ~0.5 s to start; tiny scenes are done sooner
@@ -359,9 +345,10 @@ def build_layouts(scene: Scene, outs: dict, opts: BuildOptions | None = None,
             "label_layouts_from_one_decode": layouts,
         }
         manifests = {}
-        for layout, target, tmp in zip(layouts, targets, tmps):
+        for layout, target, tmp, token in zip(layouts, targets, tmps, tokens):
             m = _manifest(scene, target, layout, conv, opts, splits, shape, reports, build,
                           command)
+            m.extra["folder_token"] = token       # the marker's, so both must agree
             if opts.pose_plot and angles:
                 plot_histograms(angles, tmp / POSE_PLOT, conv,
                                 title=f"{scene.name}: {conv.describe()}")
@@ -371,12 +358,14 @@ def build_layouts(scene: Scene, outs: dict, opts: BuildOptions | None = None,
         close_pool(pool)
         pool = None
         for tmp, target in zip(tmps, targets):
-            refuse_if_in_use(target)      # again: a writer may have opened it while we built
-            replace_folder(tmp, target)
+            refuse_unless_ours(target)    # again: it may have changed while we built
+            refuse_if_in_use(target)      # and a reader or writer may have opened it
+            replace_folder(tmp, target, BUILD_KIND)
     except BaseException as exc:
         close_pool(pool)
         for tmp in tmps:
-            shutil.rmtree(tmp, ignore_errors=True)
+            if is_ours(tmp, BUILD_KIND):
+                shutil.rmtree(tmp, ignore_errors=True)
         raise build_error(targets[0], exc) from None  # disk full, read-only: one line; else exc
     return manifests
 

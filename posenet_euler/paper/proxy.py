@@ -35,7 +35,10 @@ import numpy as np
 
 from .. import log
 from ..data import trainval
-from ..files import atomic_write, clean_stale_folders, replace_folder, temp_folder
+from ..files import atomic_write
+from ..folders import check_replaceable, clean_stale_folders, is_ours, make_folder, replace_folder, temp_folder
+
+RENDER_KIND = "proxy-render"     # the kind in a render folder's marker (posenet_euler.folders)
 from .synth import render_frame, scene_description
 
 HALL_SCALE = 4.0            # hall metres per real metre (see the module text)
@@ -144,10 +147,12 @@ def render_proxy_scene(scene: str, trainval_dir, out, every: int = 1, workers: i
         log.warning(f"proxy {scene}: {place['violations']} of {place['checked']} sampled cameras "
                     f"are outside the room or inside a box")
     hall = render_pose(place["A"], T)
+    check_replaceable(out, RENDER_KIND, "renders", "give the proxy another data folder, or "
+                                                   "remove it yourself if you no longer need it")
     out.parent.mkdir(parents=True, exist_ok=True)
-    clean_stale_folders(out)
+    clean_stale_folders(out, RENDER_KIND)
     tmp = temp_folder(out)
-    tmp.mkdir()
+    make_folder(tmp, RENDER_KIND)
     try:
         tasks = []
         for f, Tw, Th in zip(frames, T, hall):
@@ -173,9 +178,10 @@ def render_proxy_scene(scene: str, trainval_dir, out, every: int = 1, workers: i
                                                              sc.split_files.items()},
                 "seconds": round(time.perf_counter() - t0, 1)}
         (tmp / "proxy.json").write_text(json.dumps(info, indent=2) + "\n")
-        replace_folder(tmp, out)
+        replace_folder(tmp, out, RENDER_KIND)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if is_ours(tmp, RENDER_KIND):
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
     return info
 
@@ -188,6 +194,7 @@ def prepare_scene(scene: str, trainval_dir, *, data, every: int = 1, workers: in
     """Render ``scene`` (unless rendered with the same ``every``) and build the LMDBs of both
     small nets from the split files (``--labels posenet-trainval``; the Euler net's in each of
     ``euler_seqs``); returns proxy.json."""
+    from ..data.lmdb_check import BUILD_KIND
     from ..data.lmdb_writer import BuildOptions, build_scene
     from . import experiment
 
@@ -197,7 +204,8 @@ def prepare_scene(scene: str, trainval_dir, *, data, every: int = 1, workers: in
     if info is None or info.get("every") != every:
         info = render_proxy_scene(scene, trainval_dir, folder, every=every, workers=workers)
         for old in (Path(data) / "lmdb").glob(f"{scene}_*"):      # LMDBs of an earlier render
-            shutil.rmtree(old, ignore_errors=True)
+            if is_ours(old, BUILD_KIND):                          # only builds we made
+                shutil.rmtree(old, ignore_errors=True)
     builds = [(MODELS[0][1], seq) for seq in euler_seqs] + [(MODELS[1][1], "ZYX")]
     for model, seq in builds:
         spec = experiment.model_spec(model)

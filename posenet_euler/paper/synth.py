@@ -21,7 +21,9 @@ import cv2
 import numpy as np
 
 from ..errors import ConfigError
-from ..files import clean_stale_folders, holds_only, replace_folder, temp_folder
+from ..folders import check_replaceable, clean_stale_folders, is_ours, make_folder, replace_folder, temp_folder
+
+RENDER_KIND = "synth-render"     # the kind in a render folder's marker (posenet_euler.folders)
 from .synth_poses import (DEFAULT_FRAMES, HEADING_HALF, PITCH_HALF, REGION_CENTER, REGION_HALF,
                           ROLL_HALF, ROOM_MAX, ROOM_MIN, SCALE, WORLDS, Y_DOWN,
                           _WORLD_TEXT, camera_height, from_world, pose_angles, pose_matrix,
@@ -104,15 +106,16 @@ def render_scene(out_dir, seed: int = 0, train_sequences: int = 4, test_sequence
         raise ConfigError("synth: need train_sequences >= 1, test_sequences >= 0, a positive size")
     if out.exists() and not overwrite:
         raise _exists(out)
+    check_replaceable(out, RENDER_KIND, "renders", "render into another folder, or remove it "
+                                                   "yourself if you no longer need it")
     seqs = ([("train", i) for i in range(train_sequences)]
             + [("test", i) for i in range(test_sequences)])
     if include_spin:
         seqs.append(("spin", 0))
     out.parent.mkdir(parents=True, exist_ok=True)
-    clean_stale_folders(out, recognise=holds_only(r"seq-\d+", r"(Train|Test)Split\.txt",
-                                                  r"scene\.json"))   # others' killed renders too
+    clean_stale_folders(out, RENDER_KIND)          # others' killed renders too (markers say so)
     tmp = temp_folder(out)
-    tmp.mkdir()
+    make_folder(tmp, RENDER_KIND)
     try:
         tasks, meta = [], []
         splits = {"train": [], "test": []}
@@ -162,9 +165,10 @@ def render_scene(out_dir, seed: int = 0, train_sequences: int = 4, test_sequence
         (tmp / "scene.json").write_text(json.dumps(summary, indent=2) + "\n")
         if out.exists() and not overwrite:      # appeared while rendering
             raise _exists(out)
-        replace_folder(tmp, out)
+        replace_folder(tmp, out, RENDER_KIND)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if is_ours(tmp, RENDER_KIND):
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
     summary.update(out_dir=str(out), seconds=time.perf_counter() - t0,
                    train_sequences=len(splits["train"]), test_sequences=len(splits["test"]))

@@ -12,10 +12,12 @@ the solver.
 from __future__ import annotations
 
 import datetime as _dt
+import errno
 import fcntl
 import json
 import os
 import re
+import stat
 import sys
 from pathlib import Path
 
@@ -23,7 +25,7 @@ from .. import log
 from ..errors import SolverError
 from ..files import clean_stale_matching, describe_process, pid_alive
 
-_HELD: dict[str, list] = {}          # real path of the lock file -> [fd, count]
+_HELD: dict[str, list] = {}          # lock file (real folder + name) -> [fd, count]
 
 
 def lock_path(prefix: str) -> Path:
@@ -39,23 +41,77 @@ def _holder(fd: int) -> dict:
         return {}
 
 
+def _refuse(path: Path, why: str, prefix: str) -> SolverError:
+    return SolverError(f"{path}: {why}; refusing to use it as the lock of snapshot prefix "
+                       f"'{prefix}' (nothing was written); move it away or give this run another "
+                       f"snapshot_prefix")
+
+
+def _open_lock(path: Path, prefix: str) -> tuple[int, bool]:
+    """(fd, created): a new lock file (O_EXCL) or an existing one of ours, never through a link."""
+    flags = os.O_RDWR | os.O_NOFOLLOW | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0)
+    if os.path.islink(path):
+        raise _refuse(path, f"is a symbolic link (to {os.readlink(path)})", prefix)
+    try:
+        return os.open(path, flags | os.O_CREAT | os.O_EXCL, 0o666), True
+    except FileExistsError:
+        pass
+    try:
+        fd = os.open(path, flags)
+    except OSError as exc:
+        if os.path.islink(path):        # a link put there since the check above (ELOOP)
+            raise _refuse(path, "is a symbolic link", prefix) from None
+        if exc.errno in (errno.ENOENT,):
+            return -1, False            # removed by its last holder meanwhile: try again
+        raise _refuse(path, f"cannot be opened ({exc.strerror})", prefix) from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1 or st.st_uid != os.getuid():
+        os.close(fd)
+        why = ("is not a regular file" if not stat.S_ISREG(st.st_mode) else
+               f"has {st.st_nlink} hard links (another file's name)" if st.st_nlink != 1 else
+               "belongs to another user")
+        raise _refuse(path, why, prefix)
+    return fd, False
+
+
+def _is_lock_text(fd: int) -> bool:
+    """An existing file is taken over only when it holds a lock's JSON (what a run killed with
+    SIGKILL leaves): anything else, an empty file included, is a user's file that happens to have
+    the lock's name."""
+    try:
+        raw = os.pread(fd, 4097, 0)
+    except OSError:
+        return False
+    try:
+        doc = json.loads(raw.decode("utf-8"))
+    except ValueError:
+        return False
+    return (len(raw) <= 4096 and isinstance(doc, dict) and set(doc) <= {"pid", "command", "started"}
+            and "pid" in doc)
+
+
 def acquire(prefix: str) -> str | None:
     """Take the lock of ``prefix``; returns its key for :func:`release`, or None when the prefix's
     folder does not exist or cannot be written (nothing can be snapshotted there, and the
     snapshot's own error says so).  Another live process holding it is a :class:`SolverError`
-    naming that process."""
+    naming that process.  The lock is created with O_EXCL and never opened through a symbolic
+    link; an existing file is taken over only when it is a lock's (see :func:`_is_lock_text`)."""
     path = lock_path(prefix)
     if not path.parent.is_dir():
         return None
-    key = os.path.realpath(path)
+    key = os.path.join(os.path.realpath(path.parent), path.name)
     if key in _HELD:
         _HELD[key][1] += 1
         return key
     for _ in range(10):
         try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+            fd, created = _open_lock(Path(key), prefix)
+        except SolverError as exc:
+            raise SolverError(str(exc).replace(key, str(path), 1)) from None
         except OSError:
-            return None
+            return None                 # a read-only folder: the snapshot's own error says so
+        if fd < 0:
+            continue
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -68,9 +124,10 @@ def acquire(prefix: str) -> str | None:
                 f"snapshot prefix '{prefix}' is in use by process {name}{since}: it holds "
                 f"{path}. Two runs on one prefix would overwrite each other's snapshots; wait for "
                 f"it to finish or give this run another snapshot_prefix") from None
-        # The file may have been removed by its last holder between our open and our lock.
+        # The file may have been removed (or replaced) between our open and our lock.
         try:
-            same = os.stat(path).st_ino == os.fstat(fd).st_ino
+            st, mine = os.lstat(key), os.fstat(fd)
+            same = (st.st_dev, st.st_ino) == (mine.st_dev, mine.st_ino)
         except OSError:
             same = False
         if same:
@@ -78,6 +135,9 @@ def acquire(prefix: str) -> str | None:
         os.close(fd)
     else:
         return None
+    if not created and not _is_lock_text(fd):
+        os.close(fd)
+        raise _refuse(path, "exists and is not a posenet-euler lock file", prefix)
     previous = _holder(fd)
     if previous.get("pid") and int(previous["pid"]) != os.getpid():
         log.info(f"{path}: taking over the stale lock of process {previous['pid']}, which is no "
@@ -92,7 +152,9 @@ def acquire(prefix: str) -> str | None:
 
 
 def release(key: str | None) -> None:
-    """Give back one hold of :func:`acquire`; the last one removes the file and unlocks."""
+    """Give back one hold of :func:`acquire`; the last one removes the file and unlocks.  The
+    name is removed only while it still is the file this process locked (same device and inode,
+    never through a link): whatever else was put there since is left alone."""
     if key is None or key not in _HELD:
         return
     _HELD[key][1] -= 1
@@ -100,7 +162,9 @@ def release(key: str | None) -> None:
         return
     fd, _ = _HELD.pop(key)
     try:
-        os.unlink(key)        # while still locked: a waiting run then re-creates the file
+        st, mine = os.lstat(key), os.fstat(fd)
+        if (st.st_dev, st.st_ino) == (mine.st_dev, mine.st_ino) and stat.S_ISREG(st.st_mode):
+            os.unlink(key)    # while still locked: a waiting run then re-creates the file
     except OSError:
         pass
     os.close(fd)
