@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from .commands import (baseline, demo, eval, lmdb, plot_log, poses, predict, real_baselines, run,
@@ -26,6 +27,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _no_working_directory_imports() -> None:
+    """``python -m posenet_euler`` puts the working directory first on sys.path; Caffe's binary
+    imports Python layers from PYTHONPATH only, so drop it (unless PYTHONPATH names it): run from
+    a downloaded model's folder, its ``*.py`` files are not importable by a prototxt."""
+    env = {os.path.abspath(p) for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p}
+    cwd = os.getcwd()
+    if sys.path and sys.path[0] in ("", cwd) and cwd not in env:
+        del sys.path[0]
+
+
 def main(argv=None) -> int:
     """Run one command. Argument errors print the command's usage (argparse's, and
     :class:`~posenet_euler.errors.UsageError`); any other error is one ``error:`` line, exit 2; a
@@ -33,10 +44,14 @@ def main(argv=None) -> int:
     if argv is None:    # this process is the command (tests pass argv): reuse freed memory
         from .malloc import keep_freed_memory
         keep_freed_memory()
+        _no_working_directory_imports()
     parser = build_parser()
     args = parser.parse_args(argv)
     prog = f"posenet-euler {args.command}"
     try:
+        if getattr(args, "python_path", None):
+            from .layers.python_layer import allow_python_path
+            allow_python_path(args.python_path)
         return int(args.func(args) or 0)
     except TrainingStopped as exc:
         print(f"{prog}: {exc}", file=sys.stderr)

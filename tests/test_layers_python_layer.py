@@ -1,5 +1,6 @@
 """Python layers (type "Python") in posenet_euler.Net: setup/reshape/forward/backward over Blobs,
 param_str, phase, parameters that train, and errors that name the layer."""
+import sys
 import textwrap
 
 import numpy as np
@@ -132,11 +133,29 @@ def test_a_module_that_is_nowhere_is_named(tmp_path):
         Net(str(path))
 
 
-def test_the_prototxts_folder_is_the_last_place_looked(tmp_path):
+def test_the_prototxts_folder_is_never_searched_unless_asked(tmp_path, monkeypatch):
+    """Caffe imports Python layers from sys.path only: a module beside a (downloaded) prototxt
+    is not imported; --python-path (allow_python_path) or PYTHONPATH is the opt-in."""
+    from posenet_euler.layers import python_layer
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    monkeypatch.setattr(python_layer, "_ASKED", [])
+    monkeypatch.delenv("PYTHONPATH", raising=False)
     sub = tmp_path / "model"
     sub.mkdir()
     (sub / "pylayers_near.py").write_text(MODULE)
     (sub / "net.prototxt").write_text(_net("Times").replace("pylayers_t", "pylayers_near"))
-    out = Net(str(sub / "net.prototxt")).forward(x=torch.ones(4, 3))
-    assert torch.all(out["y"] == 10)
+    with pytest.raises(NetError, match=r"^layer 'py' \(type Python\): no module 'pylayers_near' on "
+                                       r"sys.path \(looked in PYTHONPATH \(unset\); \d+ other "
+                                       r"sys.path entries .*\); one sits beside .*net.prototxt, "
+                                       r"which is not searched: pass --python-path .*model"):
+        Net(str(sub / "net.prototxt"))
+    assert "pylayers_near" not in sys.modules
+    python_layer.allow_python_path([str(sub)])
+    try:
+        out = Net(str(sub / "net.prototxt")).forward(x=torch.ones(4, 3))
+    finally:
+        sys.modules.pop("pylayers_near", None)
     np.testing.assert_array_equal(out["y"].numpy(), np.full((4, 3), 10, np.float32))
+    with pytest.raises(NetError, match=r"^--python-path nowhere: not a folder$"):
+        python_layer.allow_python_path(["nowhere"])
+

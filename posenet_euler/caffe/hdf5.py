@@ -56,46 +56,54 @@ def _open(path: Path, what: str) -> h5py.File:
     return h5py.File(path, "r")
 
 
-def _child(group, key: str, where: str, seen: set):
-    """``group[key]`` after checking the link: hard links only, and no object twice (a cycle)."""
+def checked_child(group, key: str, where: str, seen: set, error=ModelFileError):
+    """``group[key]`` after checking the link: hard links only, and no object twice (a cycle).
+    Shared with the HDF5Data layer (``error`` its DataError), so every HDF5 file gets one set of
+    checks."""
     link = group.get(key, getlink=True)
     if isinstance(link, h5py.ExternalLink):
-        raise ModelFileError(f"{where}: '{key}' is an external link to {link.filename}:"
+        raise error(f"{where}: '{key}' is an external link to {link.filename}:"
                              f"{link.path}; refusing to read another file")
     if isinstance(link, h5py.SoftLink):
-        raise ModelFileError(f"{where}: '{key}' is a soft link to {link.path}; Caffe writes "
+        raise error(f"{where}: '{key}' is a soft link to {link.path}; Caffe writes "
                              f"none, refusing it")
     obj = group[key]
     if isinstance(obj, h5py.Group):
         ident = hash(obj.id)
         if ident in seen:
-            raise ModelFileError(f"{where}: '{key}' links back to a group already read (a cycle)")
+            raise error(f"{where}: '{key}' links back to a group already read (a cycle)")
         seen.add(ident)
     return obj
 
 
-def _check_dataset(dset, where: str) -> None:
+def allocation_bound(stored: int) -> int:
+    """The most bytes a dataset storing ``stored`` bytes may decode to (see _MAX_RATIO)."""
+    return _MAX_RATIO * stored + _SLACK
+
+
+def check_dataset(dset, where: str, error=ModelFileError) -> None:
     """Refuse what would read other files or allocate far more than the file holds."""
     if dset.is_virtual:
-        raise ModelFileError(f"{where}: a virtual dataset (its data lives in other files); "
-                             f"refusing it")
+        raise error(f"{where}: a virtual dataset (its data lives in other files); refusing it")
     if dset.id.get_create_plist().get_external_count():
-        raise ModelFileError(f"{where}: stored in an external raw file; refusing to read "
-                             f"another file")
+        raise error(f"{where}: stored in an external raw file; refusing to read another file")
     if dset.dtype.kind not in "fiub":
-        raise ModelFileError(f"{where}: holds {dset.dtype} values, not numbers")
+        raise error(f"{where}: holds {dset.dtype} values, not numbers")
     count = int(np.prod(dset.shape, dtype=np.int64)) if dset.shape else 1
     if count > INT_MAX:
-        raise ModelFileError(f"{where}: {count} values, more than a Caffe blob can hold "
-                             f"(INT_MAX)")
+        raise error(f"{where}: {count} values (shape {tuple(dset.shape)}), more than a Caffe "
+                    f"blob can hold (INT_MAX)")
     stored = dset.id.get_storage_size()
-    if count * dset.dtype.itemsize > _MAX_RATIO * stored + _SLACK:
-        raise ModelFileError(f"{where}: declares {count * dset.dtype.itemsize} bytes but the file "
-                             f"stores {stored} for it; refusing to allocate them")
+    declared = count * dset.dtype.itemsize
+    if declared > allocation_bound(stored):
+        raise error(f"{where}: declares {declared} bytes but the file stores {stored} for it "
+                    f"(shape {tuple(dset.shape)}, {dset.dtype}); refusing to allocate more than "
+                    f"{allocation_bound(stored)} bytes for it ({_MAX_RATIO} x the stored bytes + "
+                    f"1 MiB, the most compression can reach)")
 
 
 def _indexed_datasets(group, where: str, seen: set) -> list[np.ndarray]:
-    items = [(k, _child(group, k, where, seen)) for k in group.keys()]
+    items = [(k, checked_child(group, k, where, seen)) for k in group.keys()]
     names = [k for k, v in items if isinstance(v, h5py.Dataset)]
     try:
         order = sorted(int(k) for k in names)
@@ -107,7 +115,7 @@ def _indexed_datasets(group, where: str, seen: set) -> list[np.ndarray]:
     out = []
     for i in order:
         dset = group[str(i)]
-        _check_dataset(dset, f"{where} blob {i}")
+        check_dataset(dset, f"{where} blob {i}")
         out.append(np.asarray(dset[()], dtype=np.float32))
     return out
 
@@ -118,14 +126,15 @@ def read_caffemodel_h5(path: Path) -> "OrderedDict[str, list[np.ndarray]]":
     try:
         with _open(path, "caffemodel") as f:
             seen: set = set()
-            if "data" not in f or not isinstance(_child(f, "data", str(path), seen), h5py.Group):
+            if "data" not in f or not isinstance(checked_child(f, "data", str(path), seen),
+                                                 h5py.Group):
                 raise ModelFileError(f"{path}: not a Caffe HDF5 model (no 'data' group)")
             # Iterative, not recursive: a deep nesting of groups is no RecursionError.
             stack = [(f["data"], "")]
             while stack:
                 group, prefix = stack.pop()
                 where = f"{path}: layer '{prefix}'" if prefix else f"{path}: group 'data'"
-                items = [(k, _child(group, k, where, seen)) for k in group.keys()]
+                items = [(k, checked_child(group, k, where, seen)) for k in group.keys()]
                 subgroups = [(k, v) for k, v in items if isinstance(v, h5py.Group)]
                 has_data = any(isinstance(v, h5py.Dataset) for _, v in items)
                 # A group with datasets, or an empty one, is a layer; one holding only groups
@@ -154,10 +163,10 @@ def write_caffemodel_h5(path: Path, mapping) -> None:
 def _int(f, key: str, path: Path, seen: set) -> int:
     if key not in f:
         raise ModelFileError(f"{path}: not a Caffe HDF5 solverstate (no '{key}')")
-    dset = _child(f, key, str(path), seen)
+    dset = checked_child(f, key, str(path), seen)
     if not isinstance(dset, h5py.Dataset):
         raise ModelFileError(f"{path}: '{key}' should be a dataset holding one integer")
-    _check_dataset(dset, f"{path}: '{key}'")
+    check_dataset(dset, f"{path}: '{key}'")
     if dset.size != 1:
         raise ModelFileError(f"{path}: '{key}' should hold one integer, has {dset.size} values")
     value = np.asarray(dset[()]).ravel()
@@ -174,7 +183,7 @@ def read_solverstate_h5(path: Path) -> caffe_pb2.SolverState:
             state.iter = _int(f, "iter", path, seen)
             state.current_step = _int(f, "current_step", path, seen)
             if "learned_net" in f:
-                dset = _child(f, "learned_net", str(path), seen)
+                dset = checked_child(f, "learned_net", str(path), seen)
                 if (not isinstance(dset, h5py.Dataset) or dset.size != 1
                         or dset.dtype.itemsize > 4096 or dset.is_virtual
                         or dset.id.get_create_plist().get_external_count()):
@@ -184,7 +193,7 @@ def read_solverstate_h5(path: Path) -> caffe_pb2.SolverState:
                     raw = raw.ravel()[0]
                 state.learned_net = raw.decode("utf-8") if isinstance(raw, bytes) else str(raw)
             if "history" in f:
-                history = _child(f, "history", str(path), seen)
+                history = checked_child(f, "history", str(path), seen)
                 if not isinstance(history, h5py.Group):
                     raise ModelFileError(f"{path}: 'history' should be a group of blobs")
                 for a in _indexed_datasets(history, f"{path}: history", seen):

@@ -5,6 +5,7 @@ from pathlib import Path
 
 from ..pose.conventions import ROTATIONS, SEQUENCES
 from ..errors import UsageError
+from . import add_python_path
 
 
 def register(sub):
@@ -47,6 +48,7 @@ def register(sub):
                    help="Bayesian PoseNet: N forwards per frame with dropout sampled; the mean is "
                         "the prediction, the trace of the samples' covariance the uncertainty "
                         "(uncertainty.csv, uncertainty.png)")
+    add_python_path(p)
     p.set_defaults(func=run, _parser=p)
     return p
 

@@ -2,6 +2,8 @@
 (:func:`posenet_euler.paper.predict.predict`)."""
 from __future__ import annotations
 
+from . import add_python_path
+
 
 def register(sub):
     p = sub.add_parser("predict", help="print the camera pose of each image",
@@ -17,6 +19,7 @@ def register(sub):
     p.add_argument("--resize", help="WIDTHxHEIGHT or shorter side (default: the manifest's, else "
                                     "455x256)")
     p.add_argument("--gpu", help="GPU id (default: CPU)")
+    add_python_path(p)
     p.set_defaults(func=run, _parser=p)
 
 

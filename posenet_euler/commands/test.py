@@ -2,6 +2,8 @@
 (:func:`posenet_euler.training.test`)."""
 from __future__ import annotations
 
+from . import add_python_path
+
 
 def _flag(p, name, **kw):
     p.add_argument(f"--{name}", f"-{name}", dest=name, **kw)
@@ -17,6 +19,7 @@ def register(sub):
     _flag(p, "gpu", help="GPU device id (default: CPU); of several ids the first is used")
     _flag(p, "level", type=int, default=0, help="net state level (default 0)")
     _flag(p, "stage", default="", help="net state stages, separated by ','")
+    add_python_path(p)
     p.set_defaults(func=run, _parser=p)
     return p
 

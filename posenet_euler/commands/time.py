@@ -7,6 +7,7 @@ from .. import fastpath, log
 from ..errors import UsageError
 from ..net import Net
 from ..devices import select_device
+from . import add_python_path
 
 
 def register(sub):
@@ -19,6 +20,7 @@ def register(sub):
     p.add_argument("--batch", type=int, help="override the batch size of Input blobs")
     p.add_argument("--gpu", help="GPU id to run on (default: CPU)")
     fastpath.add_arguments(p)   # --compile is refused: per-layer times need the eager layers
+    add_python_path(p)
     p.set_defaults(func=run, _parser=p)
 
 

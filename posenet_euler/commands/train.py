@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from .. import fastpath
 from ..training import SIGNAL_EFFECTS
+from . import add_python_path
 
 
 def _flag(p, name, **kw):
@@ -51,6 +52,7 @@ def register(sub):
           help="log a progress line (iteration, loss, lr, speed, time left) at most this often "
                "between display lines; 0 turns it off (default 60)")
     fastpath.add_arguments(p)
+    add_python_path(p)
     p.set_defaults(func=run, _parser=p)
     return p
 

@@ -1,12 +1,18 @@
 """Reading Caffe Datums back from an LMDB (ours, convert_imageset's or PoseNet's).
 
-Environments are opened read-only with ``lock=False`` so read-only folders (the golden data) work and
-several readers never contend for a lock file.
+Environments are opened read-only.  Where the LMDB has a writable ``lock.mdb`` (every build of ours,
+every LMDB Caffe or any writer made) they open it with LMDB's locking, as Caffe's ``db_lmdb`` does:
+the reader then holds LMDB's shared lock on ``lock.mdb`` and takes a slot in its reader table, so a
+rebuild in another process sees it (:func:`~.lmdb_check.refuse_if_in_use`) and refuses to replace
+the LMDB under a training.  Without one (a read-only folder, the golden data, which has no
+``lock.mdb``) they open with ``lock=False``: nothing is created in the folder, and such a reader is
+not seen by the in-use check.
 """
 from __future__ import annotations
 
 import gc
 import os
+import stat
 import struct
 import threading
 import time
@@ -33,6 +39,20 @@ _ENVS: "weakref.WeakValueDictionary[tuple, lmdb.Environment]" = weakref.WeakValu
 _ENVS_LOCK = threading.Lock()
 
 
+def _lockable(folder: Path) -> bool:
+    """Whether a reader can register in ``folder``'s lock.mdb: it exists as a regular file (not a
+    link) that this process may write.  A missing one is not created (the folder is the user's)."""
+    lock = folder / "lock.mdb"
+    try:
+        fd = os.open(lock, os.O_RDWR | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError:
+        return False
+    try:
+        return stat.S_ISREG(os.fstat(fd).st_mode)
+    finally:
+        os.close(fd)
+
+
 def open_env(path: str | os.PathLike) -> lmdb.Environment:
     """A shared read-only Environment of the LMDB folder ``path``; do not ``close()`` it."""
     path = Path(path)
@@ -50,9 +70,10 @@ def open_env(path: str | os.PathLike) -> lmdb.Environment:
                 return env
             except lmdb.Error:       # closed by someone
                 pass
+        lock = _lockable(path)
         for attempt in range(20):
             try:
-                env = lmdb.open(str(path), readonly=True, lock=False, readahead=False,
+                env = lmdb.open(str(path), readonly=True, lock=lock, readahead=False,
                                 max_readers=512, subdir=True)
                 break
             except lmdb.Error as exc:

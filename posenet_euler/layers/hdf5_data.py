@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..caffe.hdf5 import check_dataset, checked_child
 from ..errors import DataError
 from ..inputs import check_input, read_input
 from .base import Layer, register
@@ -30,6 +31,20 @@ def _resolve_listed(layer: Layer, entry: str, list_file: Path) -> Path:
                     f"found (looked in {Path.cwd()}, {layer.ctx.root}, {list_file.parent}"
                     + (f", {Path(layer.ctx.source).resolve().parent}" if layer.ctx.source else "")
                     + ")")
+
+
+def _dataset(f, name: str, where: str):
+    """The dataset ``name`` (a path of groups, "a/b"), each link on the way checked."""
+    import h5py
+    node, seen = f, set()
+    for part in [p for p in name.split("/") if p]:
+        if not isinstance(node, h5py.Group) or part not in node:
+            have = ", ".join(sorted(f.keys()))
+            raise DataError(f"{where} has no dataset '{name}' (it has: {have})")
+        node = checked_child(node, part, where, seen, DataError)
+    if not isinstance(node, h5py.Dataset):
+        raise DataError(f"{where}: '{name}' is a group, not a dataset")
+    return node
 
 
 @register("HDF5Data")
@@ -72,21 +87,25 @@ class HDF5DataLayer(Layer):
         return torch.randperm(n, generator=self._gen).tolist()
 
     def _load(self, path: Path) -> None:
+        """Caffe's hdf5_load_nd_dataset, with the checks every HDF5 file of the project gets
+        (:mod:`posenet_euler.caffe.hdf5`): no external, soft or cyclic links, no external raw
+        storage or virtual datasets (they would read other files), nothing declared beyond what
+        the file can decode to, checked before anything is allocated."""
         import h5py
         arrays = []
         check_input(path, "HDF5 data", None, DataError)     # a FIFO would block the open
         try:
             with h5py.File(path, "r") as f:
                 for t in self.param.top:
-                    if t not in f:
-                        raise DataError(f"layer '{self.name}' (type HDF5Data): {path} has no dataset "
-                                        f"'{t}' (it has: {', '.join(sorted(f.keys()))})")
-                    a = np.asarray(f[t], dtype=np.float32)
+                    where = f"layer '{self.name}' (type HDF5Data): {path}"
+                    dset = _dataset(f, t, where)
+                    check_dataset(dset, f"{where}: dataset '{t}'", DataError)
+                    a = np.asarray(dset[()], dtype=np.float32)
                     if a.ndim < 1:
                         raise DataError(f"layer '{self.name}' (type HDF5Data): {path}: dataset '{t}' "
                                         f"is a scalar; it needs a first (row) axis")
                     arrays.append(a)
-        except OSError as exc:
+        except (OSError, ValueError, TypeError, KeyError) as exc:
             raise DataError(f"layer '{self.name}' (type HDF5Data): cannot read {path}: {exc}") from None
         rows = arrays[0].shape[0]
         for t, a in zip(self.param.top, arrays):

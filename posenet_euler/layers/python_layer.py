@@ -1,7 +1,9 @@
 """Caffe's ``Python`` layer, and the Blob that pycaffe code sees.
 
 A layer ``type: "Python"`` with ``python_param { module: "m" layer: "C" param_str: "..." }`` imports
-module ``m`` (from ``sys.path``, as Caffe's PythonLayer does; the prototxt's folder is tried last),
+module ``m`` from ``sys.path`` only, as Caffe's PythonLayer does (PYTHONPATH, or ``--python-path DIR``
+on the commands, is the opt-in; the prototxt's folder is never searched, so a downloaded
+prototxt cannot bring code that runs),
 builds ``C(layer_param)`` (a subclass of :class:`Layer`, pycaffe's ``caffe.Layer``), sets its
 ``param_str``, ``phase`` (0 TRAIN, 1 TEST) and ``blobs``, then calls ``setup(bottom, top)`` and
 ``reshape(bottom, top)`` once at build time (caffe::PythonLayer::LayerSetUp, Layer::SetUp), and
@@ -16,6 +18,7 @@ shared and updated like any other. As in Caffe, ``backward`` writes their gradie
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 from pathlib import Path
 
@@ -184,20 +187,50 @@ class Layer:
         pass
 
 
+_ASKED: list[str] = []          # folders given with --python-path (for the error message)
+
+
+def allow_python_path(folders) -> None:
+    """Put ``folders`` (``--python-path``) first on ``sys.path``, as PYTHONPATH would."""
+    for folder in reversed(list(folders or ())):
+        path = Path(folder)
+        if not path.is_dir():
+            raise PythonLayerError(f"--python-path {folder}: not a folder")
+        text = str(path.resolve())
+        if text not in sys.path:
+            sys.path.insert(0, text)
+        _ASKED.insert(0, text)
+
+
+def _searched() -> str:
+    env = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+    own = [p for p in sys.path if p not in env and p not in _ASKED]
+    parts = [f"--python-path {', '.join(_ASKED)}"] if _ASKED else []
+    parts.append(f"PYTHONPATH {', '.join(env)}" if env else "PYTHONPATH (unset)")
+    parts.append(f"{len(own)} other sys.path entries (the standard library, site-packages)")
+    return "; ".join(parts)
+
+
 def _import(layer: TorchLayer, module: str):
+    """``importlib.import_module(module)`` over ``sys.path`` as it is (Caffe's
+    ``bp::import(module)``), never the prototxt's folder."""
     try:
         return importlib.import_module(module)
     except ModuleNotFoundError as exc:
-        if exc.name != module or not layer.ctx.source:
+        top = module.split(".")[0]
+        if exc.name not in (module, top):
             raise PythonLayerError(f"layer '{layer.name}' (type Python): python_param.module "
                                    f"'{module}' cannot be imported: {exc}") from exc
-    folder = str(Path(layer.ctx.source).resolve().parent)
-    if not (Path(folder) / f"{module}.py").is_file():
+        beside = ""
+        if layer.ctx.source:
+            folder = Path(layer.ctx.source).resolve().parent
+            if (folder / f"{top}.py").is_file() or (folder / top / "__init__.py").is_file():
+                beside = (f"; one sits beside {layer.ctx.source}, which is not searched: pass "
+                          f"--python-path {folder} (or put it on PYTHONPATH) if you trust it")
         raise PythonLayerError(
-            f"layer '{layer.name}' (type Python): no module '{module}' on sys.path or beside "
-            f"{layer.ctx.source}; put its folder on PYTHONPATH, as Caffe needs")
-    sys.path.append(folder)
-    return importlib.import_module(module)
+            f"layer '{layer.name}' (type Python): no module '{module}' on sys.path (looked in "
+            f"{_searched()}){beside or '; pass --python-path DIR or set PYTHONPATH, as Caffe needs'}"
+        ) from None
 
 
 class _Call(torch.autograd.Function):
