@@ -91,8 +91,9 @@ def check_dataset(dset, where: str, error=ModelFileError) -> None:
         raise error(f"{where}: holds {dset.dtype} values, not numbers")
     count = int(np.prod(dset.shape, dtype=np.int64)) if dset.shape else 1
     if count > INT_MAX:
-        raise error(f"{where}: {count} values (shape {tuple(dset.shape)}), more than a Caffe "
-                    f"blob can hold (INT_MAX)")
+        raise error(f"{where}: {count} values (shape {tuple(dset.shape)}, "
+                    f"{count * dset.dtype.itemsize} bytes), more than a Caffe blob can hold "
+                    f"(INT_MAX = {INT_MAX} values); refusing to allocate them")
     stored = dset.id.get_storage_size()
     declared = count * dset.dtype.itemsize
     if declared > allocation_bound(stored):
