@@ -64,7 +64,7 @@ def _solver(tmp_path, golden_dir) -> Path:
     return solver
 
 
-@pytest.mark.parametrize("how", ["symlink", "dangling", "hardlink", "user_file"])
+@pytest.mark.parametrize("how", ["symlink", "dangling", "hardlink", "user_file", "folder"])
 def test_lock_name_that_is_not_ours_is_refused_and_nothing_is_touched(tmp_path, golden_dir, home,
                                                                       how):
     solver = _solver(tmp_path, golden_dir)
@@ -75,6 +75,8 @@ def test_lock_name_that_is_not_ours_is_refused_and_nothing_is_touched(tmp_path, 
         lock.symlink_to(home / "not-yet.txt")
     elif how == "hardlink":
         os.link(home / "victim.txt", lock)
+    elif how == "folder":
+        lock.mkdir()
     else:
         lock.write_text("my notes, not a lock\n")
     before, snaps = tree(home), tree(solver.parent / "snaps")
@@ -82,7 +84,8 @@ def test_lock_name_that_is_not_ours_is_refused_and_nothing_is_touched(tmp_path, 
     line = error_line(r)
     why = {"symlink": f"is a symbolic link \\(to {home / 'victim.txt'}\\)",
            "dangling": "is a symbolic link", "hardlink": "has 2 hard links",
-           "user_file": "exists and is not a posenet-euler lock file"}[how]
+           "user_file": "exists and is not a posenet-euler lock file",
+           "folder": "is a folder, not a lock file"}[how]
     assert __import__("re").match(
         rf"posenet-euler train: error: snaps/s\.lock: {why}.*; refusing to use it as the lock of "
         rf"snapshot prefix 'snaps/s' \(nothing was written\); move it away", line), line

@@ -63,6 +63,8 @@ def _open_lock(path: Path, prefix: str) -> tuple[int, bool]:
             raise _refuse(path, "is a symbolic link", prefix) from None
         if exc.errno in (errno.ENOENT,):
             return -1, False            # removed by its last holder meanwhile: try again
+        if exc.errno == errno.EISDIR:
+            raise _refuse(path, "is a folder, not a lock file", prefix) from None
         raise _refuse(path, f"cannot be opened ({exc.strerror})", prefix) from None
     st = os.fstat(fd)
     if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1 or st.st_uid != os.getuid():
