@@ -272,3 +272,15 @@ def test_hdf5data_reads_nothing_from_elsewhere_and_allocates_nothing_unbounded(t
     after = tree(tmp_path)
     after.pop("work/snaps", None)
     assert after == before
+
+
+def test_our_reader_creates_nothing_in_an_lmdb_folder_without_lock_mdb(tmp_path, golden_dir):
+    """Readers register in lock.mdb only where one exists (every writer makes it); a folder
+    without one (Caffe's golden LMDBs here) gets none: reading writes nothing there."""
+    from posenet_euler.data.lmdb_reader import LmdbReader
+    db = tmp_path / "db"
+    shutil.copytree(golden_dir / "data" / "convert_raw_lmdb", db)
+    before = tree(tmp_path)
+    with LmdbReader(db) as r:
+        assert len(r) > 0
+    assert tree(tmp_path) == before

@@ -80,6 +80,9 @@ def open_env(path: str | os.PathLike) -> lmdb.Environment:
                 # An Environment that just became garbage (its weak reference already cleared,
                 # e.g. by a collection running in another thread) is still open until it is
                 # deallocated; collect and retry instead of failing on that race.
+                if lock and "already open" not in str(exc):
+                    lock = False    # a lock.mdb LMDB cannot use (another version's, damaged):
+                    continue        # read lock-free, as before, rather than refuse the data
                 if "already open" not in str(exc) or attempt == 19:
                     raise DataError(f"{path}: cannot open LMDB ({exc})") from None
                 gc.collect()
