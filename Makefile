@@ -1,7 +1,8 @@
 # posenet-euler: every entry point of the project.
 #   make install            .venv with the package and its test extras
 #   make test               the whole test suite (CI runs this)
-#   make demo               synthetic scene -> LMDB -> both small nets -> comparison (CPU, minutes)
+#   make demo [ITERS=N] [RESUME=1]  synthetic scene -> LMDB -> both small nets -> comparison
+#                           (CPU, minutes) -> experiments/demo/results.json
 #   make lmdb SCENE=fire    LMDBs of a scene (Euler and quaternion labels, 455x256, mean image)
 #   make train SCENE=fire MODEL=posenet_euler [ITERS=N] [WEIGHTS=googlenet.caffemodel] [GPU=0]
 #                           [RESUME=1]  RESUME=1 continues the run from its latest snapshot
@@ -34,6 +35,8 @@ REPRODUCE ?=
 JOBS     ?= 2
 DATA     ?= data
 RUNS     ?= runs
+# Results files with provenance (posenet_euler/results.py); `make docs` renders README from them.
+EXPERIMENTS ?= experiments
 # β of PoseNet's quaternion loss per scene (caffe_models/README.md: none is published per scene;
 # PoseNet's released prototxt uses 500, inside its indoor 120-750 and outdoor 250-2000 ranges).
 BETA_DEFAULT    ?= 500
@@ -54,7 +57,7 @@ ITERFLAG = $(if $(ITERS),--iterations $(ITERS))
         baselines table1-proxy
 
 help:
-	@sed -n '2,20p' Makefile
+	@sed -n '2,21p' Makefile
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/pip install -q pip==26.3
@@ -77,7 +80,8 @@ $(DATA)/7scenes/synthetic/TrainSplit.txt: | $(STAMP)
 synth: $(DATA)/7scenes/synthetic/TrainSplit.txt
 
 demo: $(STAMP) synth
-	$(CLI) demo --data $(DATA) --runs $(RUNS) --beta $(BETA_synthetic) $(GPUFLAG) $(ITERFLAG)
+	$(CLI) demo --data $(DATA) --runs $(RUNS) --beta $(BETA_synthetic) $(GPUFLAG) $(ITERFLAG) \
+	    $(if $(RESUME),--resume) --results $(EXPERIMENTS)/demo/results.json
 
 lmdb: $(STAMP) $(if $(filter synthetic,$(SCENE)),synth)
 	$(CLI) lmdb $(SCENE) --data $(DATA) --layout euler,quaternion

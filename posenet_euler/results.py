@@ -22,6 +22,7 @@ import datetime as _dt
 import json
 import os
 import platform
+import shlex
 import subprocess
 import time
 from pathlib import Path
@@ -95,6 +96,51 @@ class Provenance:
                 "load": {"start": self.load_start, "end": load_now(), "cpus": os.cpu_count()}}
 
 
+def make_invocation(target: str) -> dict | None:
+    """``{"target": target, "vars": {...}}`` when make runs this command (MAKELEVEL is set): the
+    variables given on make's command line, which GNU make passes on in MAKEFLAGS after ``--``."""
+    if not os.environ.get("MAKELEVEL"):
+        return None
+    flags = os.environ.get("MAKEFLAGS", "")
+    assigned = flags.split(" -- ", 1)[1] if " -- " in flags else ""
+    try:
+        words = shlex.split(assigned.replace("\\ ", "\x00"))
+    except ValueError:
+        words = assigned.split()
+    pairs = (w.replace("\x00", " ").split("=", 1) for w in words if "=" in w)
+    return {"target": target, "vars": {k: v for k, v in pairs}}
+
+
+def command_line(prog: str = "posenet-euler", argv: list[str] | None = None) -> list[str]:
+    """This process's command as a user types it: ``posenet-euler`` and its arguments."""
+    import sys
+    return [prog, *(sys.argv[1:] if argv is None else argv)]
+
+
+def _duration(s: float) -> str:
+    s = int(round(s))
+    return f"{s // 60} min {s % 60} s" if s >= 60 else f"{s} s"
+
+
+def provenance_line(meta: dict) -> str:
+    """One sentence for a document: what ran, at which commit, when, on what, how long, at
+    which load (rendered under every table by the render functions)."""
+    make = meta.get("make")
+    if make:
+        cmd = " ".join(["make", make["target"], *(f"{k}={v}" for k, v in make["vars"].items())])
+    else:
+        cmd = shlex.join(meta["command"])
+    m = meta.get("machine") or {}
+    load = meta.get("load") or {}
+    when = (meta.get("date") or "")[:10]
+    commit = (meta.get("commit") or "unknown")[:7] + ("+" if meta.get("dirty") else "")
+    wall = f", {_duration(meta['wall_s'])}" if meta.get("wall_s") is not None else ""
+    at = (f" at load {load['start']}–{load['end']}" if load.get("start") is not None
+          and load.get("end") is not None else "")
+    return (f"`{cmd}` (commit {commit}, {when}, {m.get('cpus', '?')} CPUs{wall}{at}; "
+            f"`meta` of the results file)")
+
+
 META_KEYS = ("command", "make", "commit", "settings", "date", "machine", "wall_s", "load")
 
 
@@ -102,6 +148,7 @@ def write_results(path: str | os.PathLike, figures: dict, provenance: Provenance
                   *, wall_s: float | None = None) -> Path:
     """``figures`` with its ``meta`` block into ``path`` (JSON, atomically)."""
     meta = provenance.meta(wall_s) if isinstance(provenance, Provenance) else dict(provenance)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     body = {"meta": meta, **{k: v for k, v in figures.items() if k != "meta"}}
     return atomic_write(path, json.dumps(body, indent=1, sort_keys=False, allow_nan=False) + "\n",
                         what="results file")
