@@ -13,6 +13,7 @@
 #   make sweep              β / w2 sensitivity of both losses (small nets)
 #   make baselines TRAINVAL=DIR   mean pose, oracle, Euler statistics of PoseNet's 7-Scenes splits
 #   make table1-proxy TRAINVAL=DIR  Table 1 proxy: synthetic room along the real trajectories
+#   make docs               renders README.md / docs/ tables from the committed results files
 #   make bench [ARGS=--compile]  benchmarks -> bench/results.json (~4 min on 2 cores)
 # ITERS overrides the solver's max_iter (the paper nets: 30000). CPU cost measured on 2 cores
 # (experiments/solver_readings.md): a full GoogLeNet paper net at batch 64 ~6.1 s/iteration
@@ -54,10 +55,10 @@ GPUFLAG = $(if $(GPU),--gpu $(GPU))
 ITERFLAG = $(if $(ITERS),--iterations $(ITERS))
 
 .PHONY: help install test test-fast demo synth lmdb train reproduce table1 sweep bench clean \
-        baselines table1-proxy
+        baselines table1-proxy docs
 
 help:
-	@sed -n '2,21p' Makefile
+	@sed -n '2,22p' Makefile
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/pip install -q pip==26.3
@@ -111,13 +112,13 @@ table1: $(STAMP)
 
 sweep: $(STAMP) synth
 	$(CLI) sweep $(SCENE) --data $(DATA) --runs $(RUNS) --iterations $(SWEEP_ITERS) \
-	    --betas $(SWEEP_BETAS) --w2 $(SWEEP_W2) $(GPUFLAG)
+	    --betas $(SWEEP_BETAS) --w2 $(SWEEP_W2) $(GPUFLAG) --results $(EXPERIMENTS)/sweep/results.json
 
 # PoseNet's 7-Scenes split files (<scene>_{train,val}.txt; poses only): runs/real_baselines.{json,md}
 TRAINVAL ?=
 baselines: $(STAMP)
 	@test -n "$(TRAINVAL)" || { echo "make baselines: set TRAINVAL=DIR, the folder of PoseNet's <scene>_train.txt / <scene>_val.txt"; exit 2; }
-	$(CLI) real-baselines $(TRAINVAL) --out $(RUNS)
+	$(CLI) real-baselines $(TRAINVAL) --out $(RUNS) --results $(EXPERIMENTS)/real_baselines/results.json
 
 # Synthetic appearance, real motion: data/proxy/ (renders, LMDBs) and runs/proxy/ (runs, table).
 PROXY_EVERY ?= 2
@@ -128,6 +129,10 @@ table1-proxy: $(STAMP)
 	$(CLI) table1-proxy $(TRAINVAL) --data $(DATA)/proxy --runs $(RUNS)/proxy \
 	    --every $(PROXY_EVERY) --iterations $(PROXY_ITERS) --beta $(BETA_DEFAULT) \
 	    $(if $(PROXY_SEQ_CHECK),--seq-check $(PROXY_SEQ_CHECK))
+
+# Every table of numbers in README.md and docs/ from its results file (tests/test_docs.py checks).
+docs: $(STAMP)
+	$(PY) tools/docs.py
 
 bench: $(STAMP)
 	$(PY) bench/run.py $(ARGS)

@@ -248,6 +248,52 @@ def plot(doc: dict, path: Path) -> None:
     save_figure(fig, path)
 
 
+# README's and caffe_models/README.md's tables (tools/docs.py renders them from this JSON).
+def _spec_max_iter(net: str) -> int:
+    from posenet_euler.paper.experiment import model_spec as _spec
+    return read_solver_param(_spec(net).solver).max_iter
+
+
+def _dur(seconds: float) -> str:
+    if seconds >= 3600:
+        return f"about {seconds / 3600:.0f} h" + (f" ({seconds / 86400:.1f} days)"
+                                                  if seconds >= 86400 else "")
+    return f"about {seconds / 60:.1f} min"
+
+
+def cost_md(doc: dict) -> str:
+    """Training cost per model: s / iteration, 1,000 iterations, its max_iter."""
+    from posenet_euler.results import provenance_line
+    crops = {"posenet_euler": "GoogLeNet, 224 crops", "posenet_quaternion": "GoogLeNet, 224 crops"}
+    lines = ["| model | batch | s / iteration | 1,000 iterations | its `max_iter` |",
+             "|---|---:|---:|---:|---|"]
+    for net, c in doc["costs"].items():
+        s, n = c["seconds_per_iteration"], _spec_max_iter(net)
+        k = f"{s * 1000 / 3600:.1f} h" if s * 1000 >= 3600 else f"{s * 1000:.0f} s"
+        lines.append(f"| `{net}` ({crops.get(net, '64×64 crops')}) | {c['batch']} | {s:g} | {k} | "
+                     f"{n:,}: {_dur(s * n)} |")
+    return "\n".join(lines) + "\n\n" + provenance_line(doc["meta"]) + "\n"
+
+
+def divergence_md(doc: dict) -> str:
+    """Each paper net x each solver: the loss at iterations 0/10/100/300, where it diverged."""
+    from posenet_euler.results import provenance_line
+    names = {"posenet_euler": "PoseNet-Euler", "posenet_quaternion": "quaternion, β = 500"}
+    kinds = {"solver": "(AdaGrad)", "solver_sgd": "(SGD)", "solver_sgd_clip": ""}
+    lines = ["| net | solver | loss @0 | @10 | @100 | @300 | diverged at |",
+             "|---|---|---|---|---|---|---|"]
+    for key, r in doc["readings"].items():
+        net, solver = key.split("/")
+        losses, div = r["losses"], r.get("diverged_at")
+        at = [("—" if div is not None and i >= div or i >= len(losses) else
+               f"{losses[i]:,.0f}" if losses[i] >= 1000 else f"{losses[i]:.4g}")
+              for i in (0, 10, 100, 300)]
+        where = "—" if div is None else f"**{div}** (largest finite loss {r['max_loss']:.3g})"
+        lines.append(f"| {names.get(net, net)} | `{solver}.prototxt` {kinds.get(solver, '')} | "
+                     + " | ".join(at) + f" | {where} |")
+    return "\n".join(lines) + "\n\n" + provenance_line(doc["meta"]) + "\n"
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--parts", default="readings,costs",
@@ -268,6 +314,10 @@ def main(argv=None) -> int:
     args.nets, args.solvers = args.nets.split(","), args.solvers.split(",")
     args.cost_nets = args.cost_nets.split(",")
     parts = set(args.parts.split(","))
+    from posenet_euler.results import Provenance, command_line
+    prov = Provenance(command_line("python", ["experiments/solver_readings.py",
+                                              *(sys.argv[1:] if argv is None else argv)]),
+                      {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()})
     json_path = args.out.with_suffix(".json")
     doc = json.loads(json_path.read_text()) if json_path.is_file() else {}
     now = _dt.datetime.now().isoformat(timespec="seconds")
@@ -296,6 +346,7 @@ def main(argv=None) -> int:
             run_costs(args, doc["costs"], save)
             doc["costs_config"]["wall_s"] = round(time.perf_counter() - t, 1)
         log.remove_file(log_file)
+        doc["meta"] = prov.meta()
         save()
     atomic_write(args.out.with_suffix(".md"), markdown(doc))
     plot(doc, args.out.with_suffix(".png"))

@@ -137,7 +137,8 @@ def provenance_line(meta: dict) -> str:
     wall = f", {_duration(meta['wall_s'])}" if meta.get("wall_s") is not None else ""
     at = (f" at load {load['start']}–{load['end']}" if load.get("start") is not None
           and load.get("end") is not None else "")
-    return (f"`{cmd}` (commit {commit}, {when}, {m.get('cpus', '?')} CPUs{wall}{at}; "
+    note = ", meta reconstructed from the file's own record" if meta.get("note") else ""
+    return (f"`{cmd}` (commit {commit}, {when}, {m.get('cpus', '?')} CPUs{wall}{at}{note}; "
             f"`meta` of the results file)")
 
 

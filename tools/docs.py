@@ -9,13 +9,17 @@ A rendered block in a Markdown file is::
 ``render`` names a function ``f(results: dict) -> str`` (``results`` is the whole file as
 ``posenet_euler.results.read_results`` returns it, ``meta`` included); its text replaces
 whatever stands between the two markers. ``python tools/docs.py`` rewrites the documents,
-``python tools/docs.py --check`` exits 1 naming every block that differs (tests/test_docs.py).
+``python tools/docs.py --check`` exits 1 naming every block that differs, every results file
+whose ``meta.make`` no longer matches what that Makefile target runs, and every table of numbers
+outside a rendered block that ``ALLOWED`` does not name with a reason (tests/test_docs.py).
 """
 from __future__ import annotations
 
 import argparse
 import importlib
 import re
+import shlex
+import subprocess
 import sys
 from pathlib import Path
 
@@ -53,6 +57,101 @@ def render_text(text: str, root: Path = REPO) -> tuple[str, list[str]]:
     return BLOCK.sub(sub, text), changed
 
 
+# Tables with digits outside rendered blocks, each with why it is not a results file's (matched
+# by the start of the table's header line). Everything else with a digit in a body cell fails.
+ALLOWED = {
+    ("README.md", "| command | what it does |"):
+        "command reference: what each command does and sample lines it prints",
+    ("README.md", "| what | measured (max"):
+        "tolerances that tests/test_*_golden.py assert against Caffe's outputs on every run",
+    ("README.md", "| when… | you get |"):
+        "behaviour on bad input, each row asserted by the test it names (owned by robust/safety)",
+    ("README.md", "| full PoseNet-Euler GoogLeNet"): "Benchmarks: bench/results.json (owned by perf)",
+    ("README.md", "| also in the same run |"): "Benchmarks: bench/results.json (owned by perf)",
+    ("README.md", "| data pipeline (batch 64"): "Benchmarks: bench/results.json (owned by perf)",
+    ("README.md", "| scene | ZYX lock (test) | paper PoseNet"): "Table 1 proxy (owned by study)",
+    ("README.md", "| scene | paper PoseNet | paper Euler | proxy"): "Table 1 proxy (owned by study)",
+    ("README.md", "| Euler net's labels |"): "Table 1 proxy (owned by study)",
+    ("docs/benchmarks.md", "|"): "bench/results.json (owned by perf)",
+    ("experiments/solver_readings.md", "|"):
+        "written by experiments/solver_readings.py from solver_readings.json beside it",
+    ("docs/median_vs_mean.md", "| # | 1 | 2 |"): "a worked example of ten made-up errors",
+    ("caffe_models/README.md", "| folder | what | input |"): "the shipped models' settings",
+    ("caffe_models/README.md", "| | `solver.prototxt`"): "the shipped solvers' settings",
+    ("caffe_models/README.md", "| scene | β here |"): "the β each scene is given (the Makefile's table)",
+}
+TABLE_LINE = re.compile(r"^\s*\|")
+CODE = re.compile(r"`[^`]*`")
+
+
+def tables(text: str):
+    """(line number, header line, body lines) of every Markdown table outside rendered blocks."""
+    text = BLOCK.sub(lambda m: m["open"] + "\n" * m["body"].count("\n") + m["close"], text)
+    lines, out, i = text.split("\n"), [], 0
+    while i < len(lines):
+        if TABLE_LINE.match(lines[i]) and i + 1 < len(lines) and re.match(r"^\s*\|[\s:|-]+\|\s*$", lines[i + 1]):
+            j = i + 2
+            while j < len(lines) and TABLE_LINE.match(lines[j]):
+                j += 1
+            out.append((i + 1, lines[i], lines[i + 2:j]))
+            i = j
+        else:
+            i += 1
+    return out
+
+
+def unbacked_tables(doc: Path, root: Path = REPO) -> list[str]:
+    """Tables of ``doc`` with a digit in a body cell (code spans aside) that are neither a
+    rendered block nor in ``ALLOWED``."""
+    rel = doc.relative_to(root).as_posix()
+    bad = []
+    for line, head, body in tables(doc.read_text()):
+        if any(rel == d and head.strip().startswith(h) for d, h in ALLOWED):
+            continue
+        if any(re.search(r"\d", CODE.sub("", row)) for row in body):
+            bad.append(f"{rel}:{line}: a table of numbers outside a rendered block: {head[:60]}")
+    return bad
+
+
+def results_files(root: Path = REPO) -> list[str]:
+    """Every results file that a document renders from."""
+    found = []
+    for doc in documents(root):
+        if doc.is_file():
+            found += [m["path"] for m in BLOCK.finditer(doc.read_text()) if m["path"] not in found]
+    return found
+
+
+def make_command(target: str, variables: dict, root: Path = REPO) -> list[str]:
+    """The posenet-euler command that ``make TARGET VARS…`` runs today (``make -n``; the venv
+    and the synthetic scene taken as made): its arguments after ``-m posenet_euler``."""
+    out = subprocess.run(["make", "-n", "-s", "-o", ".venv/.installed", "-o", "synth",
+                          "--no-print-directory", target,
+                          *(f"{k}={v}" for k, v in variables.items())],
+                         cwd=root, capture_output=True, text=True, timeout=60)
+    script = out.stdout.replace("\\\n", " ")
+    for line in script.splitlines():
+        words = shlex.split(line)
+        if "posenet_euler" in words and "-m" in words:
+            return ["posenet-euler", *words[words.index("posenet_euler") + 1:]]
+    raise ValueError(f"make -n {target} runs no posenet-euler command:\n{out.stdout}{out.stderr}")
+
+
+def stale_commands(root: Path = REPO) -> list[str]:
+    """Results files whose ``meta.command`` is not what their ``meta.make`` target runs today."""
+    bad = []
+    for path in results_files(root):
+        meta = read_results(root / path)["meta"]
+        make = meta.get("make")
+        if not make:
+            continue
+        today = make_command(make["target"], make.get("vars") or {}, root)
+        if today != meta["command"]:
+            bad.append(f"{path}: made by {shlex.join(meta['command'])}; "
+                       f"make {make['target']} runs {shlex.join(today)} today")
+    return bad
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="change nothing; exit 1 when a block differs")
@@ -68,7 +167,10 @@ def main(argv=None) -> int:
             atomic_write(doc, new, what="document")
     for line in stale:
         print(("differs from its results file: " if args.check else "rendered ") + line)
-    return 1 if stale and args.check else 0
+    problems = stale_commands() + [b for d in documents() if d.is_file() for b in unbacked_tables(d)]
+    for line in problems:
+        print(line)
+    return 1 if (stale and args.check) or problems else 0
 
 
 if __name__ == "__main__":

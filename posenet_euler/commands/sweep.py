@@ -27,18 +27,25 @@ def register(sub):
                    help="skip the EuclideanLoss vs EulerLoss (wrapped difference) comparison")
     p.add_argument("--euler-model", default="posenet_euler_small")
     p.add_argument("--quaternion-model", default="posenet_quaternion_small")
+    p.add_argument("--results", metavar="PATH",
+                   help="also write the table's figures with their provenance to PATH "
+                        "(make sweep: experiments/sweep/results.json)")
     add_run_arguments(p)
     p.set_defaults(func=run, _parser=p)
 
 
 def run(args) -> int:
     from ..paper.sweep import run_sweep
+    from ..results import Provenance, command_line, make_invocation
+    prov = Provenance(command_line(), {k: v for k, v in vars(args).items()
+                                       if not k.startswith("_") and k != "func"},
+                      make_invocation("sweep"))
     table, files = run_sweep(
         args.scene, runs=args.runs, data=args.data, betas=_floats(args.betas), w2=_floats(args.w2),
         euler_seqs=args.euler_seqs.split(","), euler_loss=not args.no_euler_loss,
         euler_model=args.euler_model, quaternion_model=args.quaternion_model,
         iterations=args.iterations, workers=args.workers, gpu=args.gpu,
-        fastpath=FastPath.from_args(args))
+        fastpath=FastPath.from_args(args), results_path=args.results, provenance=prov)
     print(table)
     print(f"wrote {', '.join(map(str, files[:-1]))} and {files[-1]}")
     return 0

@@ -100,3 +100,26 @@ def markdown(doc: dict, command: str = "") -> str:
             "centre moves smoothly and little when it turns). Sign: the largest-magnitude "
             "component is positive in every quaternion (Shepperd's method) while w < 0 in some."]
     return "\n".join(out) + "\n"
+
+
+# The README's tables (tools/docs.py renders them from experiments/real_baselines/results.json,
+# which `make baselines` writes): the same functions as runs/real_baselines.md and the terminal.
+def _with_meta(lines: list[str], res: dict) -> str:
+    from ..results import provenance_line
+    return "\n".join(lines) + "\n\n" + provenance_line(res["meta"]) + "\n"
+
+
+def baselines_md(res: dict) -> str:
+    return _with_meta(baseline_table(res["scenes"]), res)
+
+
+def euler_md(res: dict) -> str:
+    return _with_meta(euler_table(res["scenes"]), res)
+
+
+def exposure_md(res: dict) -> str:
+    return _with_meta(exposure_table(res["scenes"]), res)
+
+
+def evidence_md(res: dict) -> str:
+    return _with_meta(evidence_table(res["scenes"]), res)

@@ -29,9 +29,11 @@ def run_sweep(scene: str = "synthetic", *, runs="runs", data="data", betas=(1, 1
               w2=(0.3, 1, 3), euler_seqs=("ZYX", "YXZ"), euler_loss: bool = True,
               euler_model: str = "posenet_euler_small",
               quaternion_model: str = "posenet_quaternion_small", iterations: int | None = None,
-              workers: int | None = None, gpu: str | None = None, fastpath=None
-              ) -> tuple[str, list[Path]]:
-    """Every run of the sweep; returns (the Markdown table, the files written)."""
+              workers: int | None = None, gpu: str | None = None, fastpath=None,
+              results_path=None, provenance=None) -> tuple[str, list[Path]]:
+    """Every run of the sweep; returns (the Markdown table, the files written; with
+    ``results_path`` and ``provenance`` also a results file, ``make sweep``'s
+    experiments/sweep/results.json)."""
     common = dict(runs=runs, data=data, iterations=iterations, workers=workers, gpu=gpu,
                   fastpath=fastpath)
     results = []
@@ -53,7 +55,20 @@ def run_sweep(scene: str = "synthetic", *, runs="runs", data="data", betas=(1, 1
     atomic_write(out / "sweep.md", table)
     atomic_write(out / "sweep.json", json.dumps(results, indent=2) + "\n")
     plot_sweep(results, quaternion_model, euler_model, out / "sweep.png")
-    return table, [out / "sweep.md", out / "sweep.json", out / "sweep.png"]
+    files = [out / "sweep.md", out / "sweep.json", out / "sweep.png"]
+    if results_path is not None and provenance is not None:
+        from ..results import write_results
+        files.append(write_results(results_path, {"scene": Path(scene).name, "runs": results},
+                                   provenance))
+    return table, files
+
+
+def sweep_md(res: dict) -> str:
+    """README's sweep table from ``experiments/sweep/results.json`` (tools/docs.py)."""
+    from ..results import provenance_line
+    its = sorted({x["iterations"] for x in res["runs"]})
+    return (sweep_table(res["runs"]) + f"\n{', '.join(map(str, its))} iterations per run; "
+            + provenance_line(res["meta"]) + "\n")
 
 
 def sweep_table(results: list[dict]) -> str:
