@@ -266,4 +266,4 @@ def test_a_new_run_sets_the_earlier_one_aside(tiny):
     assert json.loads((kept / "summary.json").read_text())["created"] == old
     summary = json.loads((folder / "summary.json").read_text())
     assert summary["run"] == {"model": "posenet_euler_small", "iterations": 3,
-                              "data": "real", "weights": None}
+                              "data": "unknown", "weights": None}   # no scene.json, no depth

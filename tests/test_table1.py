@@ -60,11 +60,16 @@ def test_paper_csv_matches_the_paper_text():
         assert [r.train_frames, r.test_frames] + [r.values[k] for k in order] == printed[r.scene]
 
 
-@pytest.mark.parametrize("make", [False, True])
-def test_empty_or_missing_runs_prints_paper_and_no_data(tmp_path, capsys, make):
+def test_a_missing_runs_folder_is_an_error_not_a_table(tmp_path, capsys):
+    assert main(["table1", "--runs", str(tmp_path / "nonexistent")]) == 2
+    cap = capsys.readouterr()
+    assert cap.out == ""
+    assert cap.err.count("\n") == 1 and "nonexistent: no such runs folder" in cap.err
+
+
+def test_empty_runs_prints_paper_and_no_data(tmp_path, capsys):
     runs = tmp_path / "runs"
-    if make:
-        runs.mkdir()
+    runs.mkdir()
     assert main(["table1", "--runs", str(runs)]) == 0
     out = capsys.readouterr().out
     rows = _rows(out)
@@ -78,8 +83,10 @@ def test_empty_or_missing_runs_prints_paper_and_no_data(tmp_path, capsys, make):
 
 def test_runs_beside_the_paper_with_differences(tmp_path, capsys):
     runs = tmp_path / "runs"
-    _summary(runs / "chess" / "posenet_euler", frames=2000)
-    _summary(runs / "chess" / "posenet_quaternion", median_position_m=0.30)
+    real = {"iterations": 30000, "data": "real"}
+    _summary(runs / "chess" / "posenet_euler", frames=2000, run={"model": "posenet_euler", **real})
+    _summary(runs / "chess" / "posenet_quaternion", median_position_m=0.30, frames=2000,
+             run={"model": "posenet_quaternion", **real})
     _summary(runs / "chess" / "mean_pose_baseline", median_position_m=1.5)
     _summary(runs / "synthetic" / "posenet_euler_small")
     (runs / "synthetic" / "not_a_run").mkdir()
@@ -100,7 +107,7 @@ def test_runs_beside_the_paper_with_differences(tmp_path, capsys):
     assert syn[3] == "— / 200" and syn[4] == "—" and syn[5] == "0.5000 m, 6.0000°"
     assert syn[6] == "—"
     assert list(rows)[-1][0] == "synthetic"        # extra scenes after the paper's
-    fire = rows[("Fire", "Euler", "posenet_euler")]
+    fire = rows[("Fire", "Euler (unknown data, not the paper's)", "posenet_euler")]
     assert "unreadable" in fire[5] and fire[6] == "—"
     assert ("Fire", "PoseNet (quaternion)", "—") in rows
     assert "summary.json" in cap.err
@@ -113,7 +120,7 @@ def test_rows_name_model_iterations_and_data_and_only_the_papers_nets_get_a_delt
     paper's numbers; every row says what was trained, how long, on what."""
     runs = tmp_path / "runs"
     run = {"model": "posenet_euler", "iterations": 30000, "data": "real"}
-    _summary(runs / "fire" / "posenet_euler", run=run)
+    _summary(runs / "fire" / "posenet_euler", run=run, frames=2000)
     _summary(runs / "fire" / "posenet_euler_small", run={**run, "model": "posenet_euler_small",
                                                          "iterations": 2400})
     _summary(runs / "fire" / "posenet_quaternion", run={**run, "model": "posenet_quaternion",
@@ -135,3 +142,54 @@ def test_rows_name_model_iterations_and_data_and_only_the_papers_nets_get_a_delt
     q = rows[("quaternion loss, small net (not the paper's)", "posenet_quaternion_small")]
     assert q[3] == "7 it., real"
     assert "Only the paper's nets trained on real data" in out
+
+
+def _lmdb_of(folder: Path, source: Path) -> Path:
+    folder.mkdir(parents=True)
+    (folder / "manifest.json").write_text(json.dumps({"scene": "fire", "label_layout": "euler",
+                                                      "source": str(source)}))
+    return folder
+
+
+def test_a_short_run_is_marked_partial_and_gets_no_delta(tmp_path, capsys):
+    """8 of 30,000 iterations and 20 of Fire's 2,000 test frames: beside the paper, marked,
+    without Δ (the issue's `+6.0795 m, +4.9114°` row)."""
+    runs = tmp_path / "runs"
+    real_scene = tmp_path / "data" / "7scenes" / "fire"
+    (real_scene / "seq-01").mkdir(parents=True)
+    (real_scene / "seq-01" / "frame-000000.depth.png").write_bytes(b"")
+    lmdb = _lmdb_of(tmp_path / "lmdb" / "fire", real_scene)
+    _summary(runs / "fire" / "posenet_euler", frames=20,
+             run={"model": "posenet_euler", "iterations": 8, "data": "real"})
+    (runs / "fire" / "posenet_euler" / "run.json").write_text(json.dumps(
+        {"model": "posenet_euler", "max_iter": 8, "lmdb": str(lmdb)}))
+    assert main(["table1", "--runs", str(runs), "--no-write"]) == 0
+    row = next(r for r in _rows(capsys.readouterr().out) if r[:3] == ["Fire", "Euler",
+                                                                      "posenet_euler"])
+    assert row[3] == "partial: 8 of 30,000 iterations, 20 of 2,000 frames; real"
+    assert row[5] == "0.6362 m, 9.7375°" and row[7] == "— (partial)" and row[10] == "— (partial)"
+
+
+def test_the_data_kind_comes_from_the_manifest_and_scene_folder_not_the_name(tmp_path, capsys):
+    """A data/7scenes/fire folder holding renders (scene.json of posenet_euler.synth) is
+    synthetic; one with neither a generator's file nor 7-Scenes' depth frames is unknown."""
+    from posenet_euler.paper.run_folder import data_kind
+    runs = tmp_path / "runs"
+    fake = tmp_path / "data" / "7scenes" / "fire"
+    fake.mkdir(parents=True)
+    (fake / "scene.json").write_text(json.dumps({"generator": "posenet_euler.synth"}))
+    bare = tmp_path / "data2" / "7scenes" / "fire"
+    bare.mkdir(parents=True)
+    assert (data_kind(fake), data_kind(bare)) == ("synthetic", "unknown")
+    for name, src in (("posenet_euler", fake), ("posenet_quaternion", bare)):
+        lmdb = _lmdb_of(tmp_path / "lmdb" / name, src)
+        _summary(runs / "fire" / name, frames=2000,          # the summary claims real data
+                 run={"model": name, "iterations": 30000, "data": "real"})
+        (runs / "fire" / name / "run.json").write_text(json.dumps({"model": name,
+                                                                    "lmdb": str(lmdb)}))
+    assert main(["table1", "--runs", str(runs), "--no-write"]) == 0
+    rows = {(r[1], r[2]): r for r in _rows(capsys.readouterr().out) if r[0] == "Fire"}
+    syn = rows[("Euler (synthetic data, not the paper's)", "posenet_euler")]
+    unk = rows[("PoseNet (quaternion) (unknown data, not the paper's)", "posenet_quaternion")]
+    assert syn[3] == "30000 it., synthetic" and syn[7] == "—"
+    assert unk[3] == "30000 it., unknown" and unk[7] == "—"

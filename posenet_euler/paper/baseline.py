@@ -72,7 +72,7 @@ def mean_pose_baseline(lmdb_dir, out=None) -> dict:
     source = manifest.extra.get("source") if manifest else None
     summary.update({"model": "mean_pose_baseline", "lmdb": str(lmdb_dir / "test_lmdb"),
                     "run": {"model": "mean_pose_baseline", "iterations": None,
-                            "data": data_kind(source) if source else "real"},
+                            "data": data_kind(source) if source else "unknown"},
                     "label_layout": layout, "mean_position": mean_pos.tolist(),
                     "mean_quaternion_wxyz": mean_q.tolist(), "quaternion_rotation": POSE_FRAME})
     if out is not None:

@@ -177,7 +177,7 @@ def prepare(scene: str, model: str, *, runs="runs", data="data", tag: str | None
     if resume:
         return run
     source = Manifest.read(db).extra.get("source")
-    info = {"scene": scene, "model": model, "data": data_kind(source) if source else "real",
+    info = {"scene": scene, "model": model, "data": data_kind(source) if source else "unknown",
             "lmdb": str(db), "label_layout": spec.layout, "resize": spec.resize,
             "max_iter": solver.max_iter, "base_lr": solver.base_lr, "solver_type": solver.type,
             "weights": weights, "position_weight": position_weight,
@@ -224,7 +224,7 @@ def evaluate_run(run: Run, weights: Path | None = None, gpu: str | None = None,
     except (OSError, ValueError):
         info = {}
     res.summary["run"] = {"model": run.spec.name, "iterations": run.max_iter,
-                          "data": info.get("data", "real"), "weights": info.get("weights")}
+                          "data": info.get("data", "unknown"), "weights": info.get("weights")}
     summary = write_results(res, run.folder, plots=plots)
     for line in summary_lines(summary):
         log.info(f"{run.scene}/{run.folder.name}: {line}")

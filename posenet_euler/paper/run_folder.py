@@ -101,13 +101,37 @@ def set_aside(folder: Path, resume: bool = False) -> Path | None:
 
 
 def data_kind(scene_folder) -> str:
-    """'synthetic' for a scene rendered by ``posenet-euler synth`` (its scene.json says so),
-    else 'real'."""
+    """What a scene folder's images are, from what made them, never from its name: 'synthetic'
+    when ``posenet-euler synth`` rendered it (its scene.json names the generator) or
+    ``table1-proxy`` did (its proxy.json); 'real' for a 7-Scenes folder with the dataset's depth
+    frames (``seq-*/frame-*.depth.png``, which no renderer here writes) or a Cambridge folder
+    (``dataset_train.txt``) without either file; else 'unknown'."""
+    folder = Path(scene_folder)
     try:
-        meta = json.loads((Path(scene_folder) / "scene.json").read_text())
-    except (OSError, ValueError):
+        meta = json.loads((folder / "scene.json").read_text())
+        if str(meta.get("generator", "")).startswith("posenet_euler"):
+            return "synthetic"
+    except (OSError, ValueError, AttributeError):
+        pass
+    if (folder / "proxy.json").is_file():
+        return "synthetic"
+    if (folder / "scene.json").is_file():
+        return "unknown"
+    if next(folder.glob("seq-*/frame-*.depth.png"), None) is not None:
         return "real"
-    return "synthetic" if str(meta.get("generator", "")).startswith("posenet_euler") else "real"
+    if (folder / "dataset_train.txt").is_file():
+        return "real"
+    return "unknown"
+
+
+def lmdb_data_kind(lmdb_dir) -> str:
+    """:func:`data_kind` of the scene folder an LMDB's manifest names as its source."""
+    from ..data.manifest import Manifest
+    try:
+        source = Manifest.read(Path(lmdb_dir)).extra.get("source")
+    except Exception:  # noqa: BLE001 - no or unreadable manifest: the kind cannot be told
+        return "unknown"
+    return data_kind(source) if source else "unknown"
 
 
 def git_commit() -> str | None:

@@ -3,11 +3,15 @@
 The paper's numbers come from ``caffe_models/paper_table1.csv`` (kept as printed, text not floats);
 ours from ``runs/<scene>/<model>/summary.json`` written by ``posenet-euler eval`` / ``run``. Each
 row names the model, its iterations and its data (real or synthetic: the summary's ``run`` entry,
-else the folder's run.json). Only the paper's own nets trained on real data are compared with the
-paper: ``posenet_quaternion`` with its PoseNet column, ``posenet_euler`` with its Euler column
+else the folder's run.json; the data kind is re-read from the run's LMDB manifest and scene
+folder, :func:`.run_folder.lmdb_data_kind`, never from a folder's name: "real", "synthetic" or
+"unknown"). Only the paper's own nets trained on real data are compared with the paper: ``posenet_quaternion`` with its PoseNet column, ``posenet_euler`` with its Euler column
 ("Our method"), with the differences; the small nets, any net trained on synthetic data,
 ``mean_pose_baseline`` and any other folder get rows of their own without paper numbers or Δ.
 Scenes in runs/ that the paper does not have (e.g. synthetic) come after the paper's eight.
+A compared run short of its solver's ``max_iter`` (caffe_models/<model>/solver.prototxt) or
+evaluated on fewer frames than the paper's test split is marked ``partial: 8 of 30,000
+iterations, 20 of 2,000 frames`` and gets no Δ.
 """
 from __future__ import annotations
 
@@ -17,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .. import log
+from ..errors import ConfigError
 
 PAPER_CSV = Path(__file__).resolve().parents[2] / "caffe_models" / "paper_table1.csv"
 METHODS = (("posenet_quaternion", "posenet", "PoseNet (quaternion)"),
@@ -114,13 +119,46 @@ def _describe(run: Run, folder: Path) -> None:
             pass
     run.model = info.get("model") or run.name.split("-", 1)[0]
     run.iterations = info.get("iterations")
-    run.data = info.get("data")
+    run.data = info.get("data") or "unknown"
+    try:
+        lmdb = json.loads((folder / "run.json").read_text()).get("lmdb")
+    except (OSError, ValueError, AttributeError):
+        lmdb = None
+    if lmdb:                      # what the LMDB's manifest and scene folder say, today
+        from .run_folder import lmdb_data_kind
+        run.data = lmdb_data_kind(lmdb)
+
+
+def shipped_max_iter(model: str | None) -> int | None:
+    """``max_iter`` of caffe_models/<model>/solver.prototxt (None for a model not shipped)."""
+    from ..caffe.io import read_solver_param
+    from .experiment import model_spec
+    try:
+        return int(read_solver_param(model_spec(model).solver).max_iter)
+    except Exception:  # noqa: BLE001 - not one of caffe_models/: nothing to compare with
+        return None
+
+
+def partial(run: Run, paper: PaperRow | None) -> str | None:
+    """'partial: 8 of 30,000 iterations, 20 of 2,000 frames' for a run shorter than its solver's
+    max_iter or evaluated on fewer frames than the paper's test split; None when complete."""
+    parts = []
+    want = shipped_max_iter(run.model)
+    if run.iterations is None:
+        parts.append("iterations unknown")
+    elif want and run.iterations < want:
+        parts.append(f"{run.iterations:,} of {want:,} iterations")
+    if paper is not None and run.summary is not None:
+        n, got = int(paper.test_frames.replace(",", "")), int(run.summary["frames"])
+        if got < n:
+            parts.append(f"{got:,} of {n:,} frames")
+    return "partial: " + ", ".join(parts) if parts else None
 
 
 def comparable(run: Run) -> str | None:
     """The paper method a run is compared with, or None: the paper's nets on real data only."""
     method = method_of(run.model or run.name)
-    return method if method and run.data != "synthetic" else None
+    return method if method and run.data == "real" else None
 
 
 def _read_summary(path: Path) -> Run:
@@ -168,6 +206,8 @@ def _ours(run: Run | None, stat: str) -> str:
 def _delta(run: Run | None, paper: PaperRow | None, method: str | None, stat: str) -> str:
     if run is None or run.summary is None or paper is None or method is None:
         return DASH
+    if partial(run, paper):
+        return f"{DASH} (partial)"
     p, o = paper.number(method, stat)
     s = run.summary
     return (f"{s[f'{stat}_position_m'] - p:+.4f} m, "
@@ -178,8 +218,9 @@ def _row(scene: str, label: str, paper: PaperRow | None, method: str | None, run
          ) -> list[str]:
     frames_p = paper.test_frames if paper else DASH
     frames_o = str(run.summary["frames"]) if run and run.summary else NO_DATA
-    cells = [scene, label, run.name if run else DASH, run.trained if run else DASH,
-             f"{frames_p} / {frames_o}"]
+    short = partial(run, paper) if (run and paper and method) else None
+    trained = f"{short}; {run.data}" if short else (run.trained if run else DASH)
+    cells = [scene, label, run.name if run else DASH, trained, f"{frames_p} / {frames_o}"]
     for stat in _STATS:
         cells += [paper.cell(method, stat) if (paper and method) else DASH, _ours(run, stat),
                   _delta(run, paper, method, stat)]
@@ -213,6 +254,9 @@ HEADER = ["Scene", "Method", "Run", "Trained (iterations, data)", "Test frames (
 
 
 def build_table(runs, paper: Paper | None = None) -> str:
+    if not Path(runs).is_dir():
+        raise ConfigError(f"{runs}: no such runs folder (make train writes runs/<scene>/<model>/; "
+                          f"--runs names another)")
     paper = paper or load_paper()
     found = scan_runs(runs)
     from .real_baselines import JSON_NAME, table1_rows      # <runs>/real_baselines.json's rows
@@ -234,7 +278,9 @@ def build_table(runs, paper: Paper | None = None) -> str:
     out.append("|" + "|".join("---" for _ in HEADER) + "|")
     out += ["| " + " | ".join(r) + " |" for r in rows]
     out += ["", "Only the paper's nets trained on real data stand beside the paper's numbers; the "
-                "small nets and synthetic data are rows of their own, without paper numbers or Δ."]
+                "small nets and synthetic or unknown data are rows of their own, without paper "
+                "numbers or Δ. A run short of its solver's max_iter or of the test split's frames "
+                "is marked partial, without Δ."]
     if paper.source or paper.notes:
         out.append("")
     if paper.source:
