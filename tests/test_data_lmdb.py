@@ -408,3 +408,18 @@ def test_a_build_from_a_stdin_program_decodes_in_process(tmp_path, seven):
                        capture_output=True, timeout=120)
     assert r.returncode == 0 and "decoding in this process" in r.stderr, r.stderr[-1500:]
     assert (tmp_path / "o" / "manifest.json").is_file()
+
+
+def test_posenet_sizes_the_default_stretch_and_the_aspect_keeping_option(tmp_path):
+    """caffe-posenet's create_posenet_lmdb_dataset.py runs cv2.resize(X, (455, 256)) on every
+    frame (the default here: a 640x480 7-Scenes frame is stretched to 16:9); its comment's rule,
+    "the shortest side is 256 pixels", is `--resize 256`: 341x256 for 640x480."""
+    scene = make_7scenes(tmp_path / "fire", train=((1, 1),), test=((2, 1),), size=(640, 480))
+    for resize, shape, name in (("455x256", (3, 256, 455), "455x256"),
+                                ("256", (3, 256, 341), "shorter side 256")):
+        out = tmp_path / resize
+        assert cli.main(["lmdb", str(scene), "--out", str(out), "--resize", resize,
+                         "--workers", "1", "--quiet"]) == 0
+        _, images, _, _ = read_all(out / "train_lmdb")
+        assert images.shape[1:] == shape
+        assert json.loads((out / "manifest.json").read_text())["resize"] == name
