@@ -267,3 +267,66 @@ def test_a_new_run_sets_the_earlier_one_aside(tiny):
     summary = json.loads((folder / "summary.json").read_text())
     assert summary["run"] == {"model": "posenet_euler_small", "iterations": 3,
                               "data": "unknown", "weights": None}   # no scene.json, no depth
+
+
+def test_demo_ctrl_c_names_make_demo_resume_and_resume_reaches_the_table(tiny, monkeypatch):
+    """SIGINT to a `demo` child during its first training: exit 130 and the command that goes on
+    (`make demo … RESUME=1` under make); `--resume` keeps nothing half-done, continues the
+    interrupted net from its snapshot, trains the other and prints the comparison; a second
+    `--resume` keeps both trainings and retrains nothing. Also the results file."""
+    import re
+    import signal
+    import subprocess
+    import sys
+    import time
+    from posenet_euler.paper.demo import demo_resume_command
+    data, runs = tiny
+    results = runs / "results.json"
+    argv = ["demo", "--data", str(data), "--runs", str(runs), "--iterations", "6",
+            "--workers", "1", "--results", str(results)]
+    env = {**_env(), "MAKELEVEL": "1", "MAKEFLAGS": " -- ITERS=6"}     # as `make demo ITERS=6`
+    proc = subprocess.Popen([sys.executable, "-m", "posenet_euler", *argv], env=env,
+                            stderr=subprocess.PIPE, text=True)
+    lines = []
+    try:
+        deadline = time.monotonic() + 200
+        for line in proc.stderr:
+            lines.append(line)
+            if "] Iteration 0 (" in line:
+                proc.send_signal(signal.SIGINT)          # the child only
+                break
+            assert time.monotonic() < deadline, "".join(lines)
+        _, rest = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    err = "".join(lines) + rest
+    assert proc.returncode == 130, err[-2000:]
+    last = err.strip().splitlines()[-1]
+    assert re.match(r"posenet-euler demo: Stopped at iteration \d of 6; snapshot \S+; resume with: "
+                    r"make demo ITERS=6 RUNS=\S+ DATA=\S+ RESUME=1 \(log: ", last), last
+    euler, quat = runs / "synthetic" / "posenet_euler_small", runs / "synthetic" / "posenet_quaternion_small"
+    assert not (euler / "summary.json").exists() and not quat.exists() and not results.exists()
+
+    monkeypatch.delenv("MAKELEVEL", raising=False)
+    assert demo_resume_command(6, runs, data) == \
+        f"posenet-euler demo --iterations 6 --runs {runs} --data {data} --resume"
+    r = subprocess.run([sys.executable, "-m", "posenet_euler", *argv, "--resume"], env=_env(),
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"Resuming {euler} from " in r.stderr
+    assert "| Euler loss (w1 = w2 = 1) [posenet_euler_small] |" in r.stdout
+    assert "| PoseNet quaternion loss [posenet_quaternion_small] |" in r.stdout
+    info = json.loads((euler / "run.json").read_text())
+    assert len(info["resumed"]) == 1 and (euler / "train.part1.log").is_file()
+    table = r.stdout[r.stdout.index("| method"):]
+    got = json.loads(results.read_text())
+    assert got["meta"]["command"][:2] == ["posenet-euler", "demo"] and "--resume" in got["meta"]["command"]
+    assert [row["iterations"] for row in got["rows"]] == [6, 6]
+
+    r = subprocess.run([sys.executable, "-m", "posenet_euler", *argv, "--resume"], env=_env(),
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stderr.count("(6 iterations, evaluated); kept") == 2 and "Resuming" not in r.stderr
+    assert r.stdout[r.stdout.index("| method"):] == table
+    assert len(json.loads((euler / "run.json").read_text())["resumed"]) == 1

@@ -27,6 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from posenet_euler.files import atomic_write  # noqa: E402
+from posenet_euler.errors import ConfigError  # noqa: E402
 from posenet_euler.results import read_results  # noqa: E402
 
 BLOCK = re.compile(r"(?P<open><!-- results: (?P<path>\S+) render: (?P<func>[\w.]+:\w+) -->\n)"
@@ -44,12 +45,20 @@ def render_block(path: str, func: str, root: Path = REPO) -> str:
     return text if text.endswith("\n") else text + "\n"
 
 
-def render_text(text: str, root: Path = REPO) -> tuple[str, list[str]]:
-    """(the text with every block rendered, the blocks whose text changed)."""
+def render_text(text: str, root: Path = REPO, problems: list | None = None
+                ) -> tuple[str, list[str]]:
+    """(the text with every block rendered, the blocks whose text changed). With ``problems``,
+    a block whose results file cannot be read stays as it is and the reason is appended."""
     changed: list[str] = []
 
     def sub(m: re.Match) -> str:
-        body = render_block(m["path"], m["func"], root)
+        try:
+            body = render_block(m["path"], m["func"], root)
+        except ConfigError as exc:
+            if problems is None:
+                raise
+            problems.append(str(exc))
+            return m[0]
         if body != m["body"]:
             changed.append(f"{m['path']} ({m['func']})")
         return m["open"] + body + m["close"]
@@ -137,10 +146,12 @@ def make_command(target: str, variables: dict, root: Path = REPO) -> list[str]:
     raise ValueError(f"make -n {target} runs no posenet-euler command:\n{out.stdout}{out.stderr}")
 
 
-def stale_commands(root: Path = REPO) -> list[str]:
+def stale_commands(root: Path = REPO, skip_missing: bool = False) -> list[str]:
     """Results files whose ``meta.command`` is not what their ``meta.make`` target runs today."""
     bad = []
     for path in results_files(root):
+        if skip_missing and not (root / path).is_file():
+            continue
         meta = read_results(root / path)["meta"]
         make = meta.get("make")
         if not make:
@@ -156,18 +167,18 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="change nothing; exit 1 when a block differs")
     args = ap.parse_args(argv)
-    stale = []
+    stale, unreadable = [], []
     for doc in documents():
         if not doc.is_file():
             continue
         text = doc.read_text()
-        new, changed = render_text(text)
+        new, changed = render_text(text, problems=unreadable)
         stale += [f"{doc.relative_to(REPO)}: {c}" for c in changed]
         if changed and not args.check:
             atomic_write(doc, new, what="document")
     for line in stale:
         print(("differs from its results file: " if args.check else "rendered ") + line)
-    problems = stale_commands() + [b for d in documents() if d.is_file() for b in unbacked_tables(d)]
+    problems = unreadable + stale_commands(skip_missing=True) + [b for d in documents() if d.is_file() for b in unbacked_tables(d)]
     for line in problems:
         print(line)
     return 1 if (stale and args.check) or problems else 0
