@@ -239,34 +239,116 @@ def wants_log_scale(values, ratio: float = LOG_SCALE_RATIO) -> bool:
     return v.size > 1 and v.max() > ratio * v.min()
 
 
-def plot_training_logs(logs, path) -> Path:
+# A point this many times the panel's median is left out of the y range (and named on the plot):
+# the iteration-0 TEST losses of the small BatchNorm nets are 1e20-1e32 (no statistics yet, as in
+# Caffe) against ~1e2 later, and set a log axis of 30 decades that flattens the curve.
+OUTLIER_RATIO = 1e6
+_PART = re.compile(r"^(?P<stem>.+)\.part(?P<k>\d+)\.log$")
+
+
+def run_groups(paths) -> list[list[Path]]:
+    """The logs of one run together, in order: ``<stem>.part1.log``, ``<stem>.part2.log``, …,
+    ``<stem>.log`` of one folder (what ``run --resume`` leaves); any other log on its own."""
+    groups: dict[tuple, list] = {}
+    for p in map(Path, paths):
+        m = _PART.match(p.name)
+        stem = m["stem"] if m else (p.name[:-4] if p.name.endswith(".log") else p.name)
+        groups.setdefault((str(p.parent.resolve()), stem), []).append(
+            (int(m["k"]) if m else 1 << 30, p))
+    return [[p for _, p in sorted(g, key=lambda x: x[0])] for g in groups.values()]
+
+
+def _until(series: tuple[list, list], first: int) -> tuple[list, list]:
+    keep = [(i, v) for i, v in zip(*series) if i < first]
+    return [i for i, _ in keep], [v for _, v in keep]
+
+
+def stitch_logs(parts) -> tuple[TrainingLog, list[int]]:
+    """One continued :class:`TrainingLog` from the logs of one run's parts, in order, and the
+    iterations where each later part resumed (the earlier part is cut there: a resumed run
+    repeats the iterations after its snapshot)."""
+    out, resumed = TrainingLog(), []
+    for lg in parts:
+        heads = [s[0] for s in [lg.iterations] + [v[0] for v in (*lg.train_outputs.values(),
+                                                                  *lg.test_outputs.values())] if s]
+        if heads and (out.iterations or out.train_outputs or out.test_outputs):
+            first = min(heads)
+            resumed.append(first)
+            out.iterations, out.loss = _until((out.iterations, out.loss), first)
+            for d in (out.train_outputs, out.test_outputs):
+                for k in d:
+                    d[k] = _until(d[k], first)
+        out.iterations += lg.iterations
+        out.loss += lg.loss
+        for mine, theirs in ((out.train_outputs, lg.train_outputs),
+                             (out.test_outputs, lg.test_outputs)):
+            for k, (its, vals) in theirs.items():
+                a, b = mine.setdefault(k, ([], []))
+                mine[k] = (a + its, b + vals)
+        out.lr.update(lg.lr)
+        out.final = lg.final or out.final
+    return out, resumed
+
+
+def outliers(lg: TrainingLog) -> list[tuple[str, int, float]]:
+    """(series label, iteration, value) of the points above ``OUTLIER_RATIO`` × the median of
+    all the log's positive values: left out of the plot's range."""
+    series = log_series(lg)
+    v = np.asarray([x for _, _, vals, _ in series for x in vals if np.isfinite(x) and x > 0])
+    if v.size < 3:
+        return []
+    limit = OUTLIER_RATIO * float(np.median(v))
+    return [(label, it, x) for label, its, vals, _ in series for it, x in zip(its, vals)
+            if np.isfinite(x) and x > limit]
+
+
+def plot_training_logs(logs, path, resumed=None) -> Path:
     """Fig. 2: one panel per (title, TrainingLog): loss, its terms and any test outputs, train
-    and test series labelled; a log-scale y axis when the values span more than 100x."""
+    and test series labelled; a log-scale y axis when the values span more than 100x;
+    :func:`outliers` left out of the range and named in the panel; ``resumed`` (a list of
+    iterations per log) drawn where a stitched run resumed."""
+    from matplotlib.transforms import blended_transform_factory
     logs = list(logs)
     n = max(len(logs), 1)
     cols = 1 if n == 1 else 2
     rows = math.ceil(n / cols)
-    fig, ax = _figure(rows, cols, (7.0 * cols, 3.6 * rows))
+    fig, ax = _figure(rows, cols, (7.0 * cols, 3.8 * rows))
     for i, a in enumerate(ax.ravel()):
         if i >= len(logs):
             a.set_visible(False)
             continue
         title, lg = logs[i]
         series = log_series(lg)
+        out = outliers(lg)
+        bad = {(label, it) for label, it, _ in out}
+        kept = []
         for label, its, vals, style in series:
+            pts = [(t, v) for t, v in zip(its, vals) if (label, t) not in bad]
+            kept += [v for _, v in pts]
+            x, y = [t for t, _ in pts], [v for _, v in pts]
             if style == "train-loss":
-                a.plot(its, vals, lw=1.4, color="k", label=label)
+                a.plot(x, y, lw=1.4, color="k", label=label)
             elif style == "train":
-                a.plot(its, vals, lw=0.8, alpha=0.8, label=label)
+                a.plot(x, y, lw=0.8, alpha=0.8, label=label)
             else:
-                a.plot(its, vals, "o--", ms=3, lw=0.8, label=label)
+                a.plot(x, y, "o--", ms=5, mec="k", mew=0.5, lw=0.8, zorder=4, label=label)
+        for k, it in enumerate((resumed or [[]] * len(logs))[i]):
+            a.axvline(it, color="0.45", ls=":", lw=1.2, label="resumed here" if k == 0 else None)
         if not series:
             a.text(0.5, 0.5, "no iterations in the log", ha="center", va="center",
                    transform=a.transAxes)
-        log_y = wants_log_scale([v for _, _, vals, _ in series for v in vals])
+        log_y = wants_log_scale(kept)
         if log_y:
             a.set_yscale("log")
-        a.set_title(title)
+        if out:
+            top = blended_transform_factory(a.transData, a.transAxes)
+            a.plot([it for _, it, _ in out], [0.97] * len(out), "^", color="tab:red", ms=6,
+                   transform=top, clip_on=False, zorder=5)
+            worst = max(out, key=lambda o: o[2])
+            title = (f"{title}\n▲ {len(out)} point(s) above the range, not to scale "
+                     f"(> {OUTLIER_RATIO:.0e} × the median):\nup to {worst[2]:.2g}, {worst[0]} at "
+                     f"iteration {worst[1]}")
+        a.set_title(title, fontsize=9 if out else None)
         a.set_xlabel("iteration")
         a.set_ylabel("loss" + (" (log scale)" if log_y else ""))
         a.grid(alpha=0.3)
@@ -276,4 +358,5 @@ def plot_training_logs(logs, path) -> Path:
 
 
 __all__ = ["EVAL_PLOTS", "TrainingLog", "log_series", "wants_log_scale", "trajectory_plane", "sequence_starts", "new_figure", "save_figure", "parse_training_log", "plot_training_logs", "log_title",
+           "run_groups", "stitch_logs", "outliers",
            "plot_errors_per_frame", "plot_error_cdf", "plot_trajectory", "evaluation_plots"]

@@ -106,3 +106,71 @@ def test_trajectory_plane_is_the_floor_in_either_world():
     assert plots.trajectory_plane(z_up) == (0, 1)                 # x-y: seen from above
     y_down = z_up[:, [1, 2, 0]]                                   # 7-Scenes: y is the vertical
     assert plots.trajectory_plane(y_down) == (0, 2)               # x-z, not the x-y side view
+
+
+def _log(its, test_at=(), huge_test_at_0=False):
+    lines = []
+    for it in its:
+        if it in test_at:
+            v = 3.2e31 if (it == 0 and huge_test_at_0) else 10.0 + 100.0 / (1 + it)
+            lines += [f"I1221 10:00:00.000000  1 base.py:237] Iteration {it}, Testing net (#0)",
+                      f"I1221 10:00:00.000000  1 base.py:226]     Test net output #0: l = {v}"]
+        lines.append(f"I1221 10:00:00.000000  1 base.py:212] Iteration {it} (1 iter/s, 1s/20 "
+                     f"iters), loss = {400.0 / (1 + it)}")
+    return "\n".join(lines) + "\n"
+
+
+def test_the_parts_of_a_resumed_run_are_one_curve(tmp_path, capsys):
+    run = tmp_path / "fire" / "posenet_euler_small"
+    run.mkdir(parents=True)
+    (run / "train.part1.log").write_text(_log(range(0, 50, 10), test_at=(0, 20, 40)))
+    (run / "train.log").write_text(_log(range(40, 90, 10), test_at=(40, 60, 80)))
+    other = tmp_path / "other.log"
+    other.write_text(_log(range(0, 30, 10)))
+    groups = plots.run_groups([run / "train.part1.log", run / "train.log", other])
+    assert groups == [[run / "train.part1.log", run / "train.log"], [other]]
+    lg, resumed = plots.stitch_logs([plots.parse_training_log(p) for p in groups[0]])
+    assert resumed == [40] and lg.iterations == [0, 10, 20, 30, 40, 50, 60, 70, 80]
+    assert lg.test_outputs["l"][0] == [0, 20, 40, 60, 80]          # 40 once, from the later part
+    out = tmp_path / "p.png"
+    assert main(["plot-log", str(run / "train.log"), str(run / "train.part1.log"),
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert f"{run / 'train.log'}: 5 iterations (40..80)" in text
+    assert f"{run / 'train.part1.log'}: 5 iterations (0..40)" in text
+    assert "one run in 2 parts, resumed at iteration 40; 9 iterations (0..80)" in text
+    assert out.read_bytes()[:8] == PNG
+
+
+def test_iteration_0_test_outliers_do_not_set_the_range_and_are_named(tmp_path, capsys):
+    log = tmp_path / "train.log"
+    log.write_text(_log(range(0, 100, 10), test_at=(0, 50), huge_test_at_0=True))
+    lg = plots.parse_training_log(log)
+    assert plots.outliers(lg) == [("test l", 0, 3.2e31)]
+    assert main(["plot-log", str(log), "--out", str(tmp_path / "o.png")]) == 0
+    assert "test l = 3.2e+31 at iteration 0 is left out of the y range" in capsys.readouterr().out
+    from matplotlib.figure import Figure
+    seen = {}
+    real_save = plots._save
+
+    def grab(fig: Figure, path):
+        a = fig.axes[0]
+        seen["ylim"], seen["title"] = a.get_ylim(), a.get_title()
+        return real_save(fig, path)
+    plots._save = grab
+    try:
+        plots.plot_training_logs([("t", lg)], tmp_path / "o2.png")
+    finally:
+        plots._save = real_save
+    assert seen["ylim"][1] < 1e3 and "1 point(s) above the range" in seen["title"]
+
+
+@pytest.mark.parametrize("content, says", [
+    (b"", "empty file"), (b"I1221 \x00\x01binary", "binary file"),
+    (b"I1221 10:00:00.000000  1 sgd.py:55] Iteration 20, lr = 0.001\n", "no training iterations")])
+def test_plot_log_refuses_what_is_not_a_training_log(tmp_path, capsys, content, says):
+    log = tmp_path / "x.log"
+    log.write_bytes(content)
+    assert main(["plot-log", str(log)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and says in err and not list(tmp_path.glob("*.png"))
