@@ -76,9 +76,14 @@ def test_mc_samples_writes_mean_and_trace_of_covariance(tmp_path, capsys):
     assert main(["eval", "--model", str(model), "--weights", str(weights), "--lmdb", str(lmdb_path),
                  "--batch", "2", "--mc-samples", "6"]) == 0
     printed = capsys.readouterr().out
-    assert "MC dropout (6 samples): median trace of covariance" in printed
     out = weights.parent
     summary = json.loads((out / "summary.json").read_text())
+    mc = summary["mc_dropout"]
+    assert mc["units"] == {"position_trace_cov": "m²", "position_sigma": "m",
+                           "orientation_trace_cov": "deg²", "orientation_sigma": "°"}
+    assert (f"MC dropout (6 samples): median standard deviation (√ of the trace of the samples' "
+            f"covariance) {mc['median_position_sigma']:.4g} m (position), "
+            f"{mc['median_orientation_sigma']:.4g}° (orientation output)") in printed
     assert summary["mc_dropout"]["samples"] == 6 and summary["mc_dropout"]["dropout_sampled_in"] == ["drop"]
     assert (out / "uncertainty.png").stat().st_size > 0
     rows = list(csv.DictReader(open(out / "uncertainty.csv")))
@@ -107,6 +112,9 @@ def test_mc_samples_writes_mean_and_trace_of_covariance(tmp_path, capsys):
             i += 1
     assert i == len(EULER_LABELS) == len(rows)
     assert all(float(r["orientation_trace_cov"]) > 0 for r in rows)
+    sig = np.array([float(r["position_sigma"]) for r in rows])
+    np.testing.assert_allclose(np.median(sig), mc["median_position_sigma"], rtol=1e-9)
+    np.testing.assert_allclose(sig ** 2, [float(r["position_trace_cov"]) for r in rows], rtol=1e-9)
 
 
 def test_mc_samples_needs_dropout_and_two_samples(tmp_path, capsys):

@@ -6,8 +6,10 @@ layer samples, as MC dropout does). The prediction is the samples' mean (a quate
 is normalised by the evaluation, as test_bayesian_posenet.py normalises it), and a frame's
 uncertainty is the trace of the samples' covariance (numpy's ``cov``, N - 1), for the position in
 m² and for the orientation output in its units squared (degrees² for Euler angles; quaternion
-units for a quaternion head), as test_bayesian_posenet.py computes them. Its figures plot the
-error against the square root of the trace, as the script's ``results.txt`` stores it.
+units for a quaternion head), as test_bayesian_posenet.py computes them. What is printed and
+plotted is its square root, a standard deviation in the output's own unit (m; ° for an Euler
+head; quaternion units for a quaternion head), as the script's ``results.txt`` stores it; the
+traces themselves (m², deg²) are in uncertainty.csv and the summary.
 
 Unlike the script, which also draws a random crop for each sample, every sample here sees the
 evaluation's centre crop: the spread measured is the dropout's alone.
@@ -113,36 +115,56 @@ def write_uncertainty(res, mc: MCDropout, out, plots: bool = True) -> dict:
         "samples": mc.samples, "dropout_sampled_in": mc.sampling, "per_frame": UNCERTAINTY_CSV,
         "median_position_trace_cov": float(np.median(pt)),
         "median_orientation_trace_cov": float(np.median(ot)),
+        "median_position_sigma": float(np.median(np.sqrt(pt))),
+        "median_orientation_sigma": float(np.median(np.sqrt(ot))),
+        "units": {"position_trace_cov": "m²", "position_sigma": "m",
+                  "orientation_trace_cov": orientation_unit(res.summary.get("prediction"))[1],
+                  "orientation_sigma": orientation_unit(res.summary.get("prediction"))[0]},
         "spearman_position_error_vs_uncertainty": _spearman(res.position_errors, pt),
         "spearman_orientation_error_vs_uncertainty": _spearman(res.orientation_errors, ot),
     }
     if plots:
         entry["plot"] = plot_uncertainty(res.position_errors, np.sqrt(pt), res.orientation_errors,
-                                         np.sqrt(ot), out / UNCERTAINTY_PNG).name
+                                         np.sqrt(ot), out / UNCERTAINTY_PNG,
+                                         entry["units"]["orientation_sigma"]).name
     res.summary["mc_dropout"] = json.loads(json.dumps(entry))
     return entry
 
 
-def plot_uncertainty(pos_err, pos_sigma, ori_err, ori_sigma, path) -> Path:
-    """Error against uncertainty (sqrt of the trace), one panel each for position and rotation."""
+def orientation_unit(prediction: str | None) -> tuple[str, str]:
+    """(unit of a standard deviation, of a trace) of the orientation head's output."""
+    return ("°", "deg²") if prediction == "euler" else ("quaternion units", "quaternion units²")
+
+
+def plot_uncertainty(pos_err, pos_sigma, ori_err, ori_sigma, path, ori_unit: str = "°") -> Path:
+    """Error against uncertainty, one labelled panel per quantity: the position error (m)
+    against the position standard deviation sqrt(trace of the xyz samples' covariance) in m, the
+    orientation error (°) against the orientation output's, in ``ori_unit``."""
     from ..plots import new_figure, save_figure
-    fig, axes = new_figure(1, 2, size=(10.0, 4.0))
-    for ax, err, sig, what in ((axes[0][0], pos_err, pos_sigma, "distance error [m]"),
-                               (axes[0][1], ori_err, ori_sigma, "rotation error [deg]")):
+    fig, axes = new_figure(1, 2, size=(10.0, 4.2))
+    for ax, err, sig, what, eunit, sunit in (
+            (axes[0][0], pos_err, pos_sigma, "position", "m", "m"),
+            (axes[0][1], ori_err, ori_sigma, "orientation", "°", ori_unit)):
         ax.scatter(sig, err, s=8, alpha=0.5)
-        ax.set_xlabel("uncertainty: sqrt(trace of the samples' covariance)")
-        ax.set_ylabel(what)
-        ax.set_title(f"{what.split(' [')[0]} vs uncertainty")
+        ax.set_xlabel(f"{what} uncertainty σ = √trace(cov of the samples) ({sunit})")
+        ax.set_ylabel(f"{what} error ({eunit})")
+        ax.set_title(f"{what.capitalize()}: error against MC-dropout σ", fontsize=10)
+        ax.grid(alpha=0.3)
     return save_figure(fig, path)
 
 
 def summary_line(entry: dict) -> str:
-    return (f"MC dropout ({entry['samples']} samples): median trace of covariance "
-            f"{entry['median_position_trace_cov']:.4g} (position), "
-            f"{entry['median_orientation_trace_cov']:.4g} (orientation); rank correlation with "
-            f"the error {entry['spearman_position_error_vs_uncertainty']:.2f} / "
-            f"{entry['spearman_orientation_error_vs_uncertainty']:.2f}")
+    u = entry.get("units") or {"orientation_sigma": "°"}
+    pos = entry.get("median_position_sigma", float(np.sqrt(entry["median_position_trace_cov"])))
+    ori = entry.get("median_orientation_sigma",
+                    float(np.sqrt(entry["median_orientation_trace_cov"])))
+    return (f"MC dropout ({entry['samples']} samples): median standard deviation (√ of the trace "
+            f"of the samples' covariance) {pos:.4g} m (position), {ori:.4g}"
+            f"{'' if u['orientation_sigma'] == '°' else ' '}{u['orientation_sigma']} "
+            f"(orientation output); rank correlation with the error "
+            f"{entry['spearman_position_error_vs_uncertainty']:.2f} (position) / "
+            f"{entry['spearman_orientation_error_vs_uncertainty']:.2f} (orientation)")
 
 
 __all__ = ["MCDropout", "trace_of_covariance", "write_uncertainty", "plot_uncertainty",
-           "summary_line"]
+           "summary_line", "orientation_unit"]
