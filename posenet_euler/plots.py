@@ -77,6 +77,9 @@ def plot_errors_per_frame(pos_err, ori_err, path, title: str | None = None,
     ax[1, 0].plot(idx, ori_err, lw=0.8, color="tab:orange")
     ax[1, 0].set_ylabel("orientation error (°)")
     ax[1, 0].set_xlabel("test frame")
+    from matplotlib.ticker import MaxNLocator
+    for a in ax[:, 0]:
+        a.xaxis.set_major_locator(MaxNLocator(integer=True))
     _stat_lines(ax[1, 0], ori_err, "°")
     ax[0, 0].set_title(title or "Orientation and position errors of the test frames")
     return _save(fig, path)
@@ -110,24 +113,31 @@ def trajectory_plane(xyz) -> tuple[int, int]:
 
 def plot_trajectory(true_xyz, pred_xyz, path, title: str | None = None, starts=()) -> Path:
     """The test trajectory in the plane of its two axes of largest spread
-    (:func:`trajectory_plane`), named in the title and the axis labels: ground truth against the
-    predictions; the ground-truth line is broken at ``starts`` so sequences are not joined."""
+    (:func:`trajectory_plane`), named in the title and the axis labels: the ground truth one line
+    per sequence (``starts``: where each later one begins; a dot marks each start), each
+    prediction a dot joined to its ground-truth frame by a thin line (its error in this plane)."""
+    from matplotlib.collections import LineCollection
     t, p = np.asarray(true_xyz, float), np.asarray(pred_xyz, float)
     i, j = trajectory_plane(t)
     names = "xyz"
     fig, ax = _figure(1, 1, (6.5, 6.0))
     a = ax[0, 0]
-    pts = t[:, [i, j]]
-    line = np.insert(pts, list(starts), np.nan, axis=0) if len(starts) else pts
-    a.plot(line[:, 0], line[:, 1], "-", lw=1.2, color="k", label="ground truth")
-    a.plot(p[:, i], p[:, j], ".", ms=3, color="tab:red", alpha=0.7, label="predicted")
+    bounds = [0, *sorted(int(s) for s in starts if 0 < s < len(t)), len(t)]
+    a.add_collection(LineCollection(np.stack([p[:, [i, j]], t[:, [i, j]]], 1), colors="tab:red",
+                                    linewidths=0.5, alpha=0.35, label="prediction → its frame"))
+    for k, (b, e) in enumerate(zip(bounds[:-1], bounds[1:])):
+        a.plot(t[b:e, i], t[b:e, j], "-", lw=1.2, color="k",
+               label=f"ground truth ({len(bounds) - 1} sequence(s))" if k == 0 else None)
+        a.plot(t[b, i], t[b, j], "o", ms=4, color="k", mfc="w")
+    a.plot(p[:, i], p[:, j], ".", ms=3, color="tab:red", alpha=0.8, label="predicted")
     a.set_xlabel(f"{names[i]} (m)")
     a.set_ylabel(f"{names[j]} (m)")
     a.set_aspect("equal", adjustable="datalim")
+    a.autoscale_view()
     a.grid(alpha=0.3)
     a.legend(fontsize=8)
     a.set_title(f"{title or 'Trajectory'}: world {names[i]}-{names[j]} plane (the two axes of "
-                f"largest spread)", fontsize=9)
+                f"largest spread; ○ a sequence's first frame)", fontsize=9)
     return _save(fig, path)
 
 

@@ -174,3 +174,40 @@ def test_plot_log_refuses_what_is_not_a_training_log(tmp_path, capsys, content, 
     assert main(["plot-log", str(log)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and says in err and not list(tmp_path.glob("*.png"))
+
+
+def _figure_of(monkeypatch, draw):
+    seen = {}
+    real = plots._save
+
+    def grab(fig, path):
+        seen["fig"] = fig
+        fig.canvas.draw()
+        return real(fig, path)
+    monkeypatch.setattr(plots, "_save", grab)
+    draw()
+    return seen["fig"]
+
+
+def test_trajectory_joins_each_prediction_to_its_frame_and_draws_sequences_apart(tmp_path,
+                                                                                  monkeypatch):
+    from matplotlib.collections import LineCollection
+    t = np.c_[np.arange(10.0), np.zeros(10), np.arange(10.0) ** 0.5]
+    p = t + 0.25
+    fig = _figure_of(monkeypatch, lambda: plots.plot_trajectory(t, p, tmp_path / "t.png",
+                                                                starts=[6]))
+    a = fig.axes[0]
+    (links,) = [c for c in a.collections if isinstance(c, LineCollection)]
+    segs = links.get_segments()
+    assert len(segs) == 10
+    np.testing.assert_allclose(segs[3], [p[3, [0, 2]], t[3, [0, 2]]])
+    truth = [ln for ln in a.lines if ln.get_linestyle() == "-" and len(ln.get_xdata()) > 1]
+    assert [len(ln.get_xdata()) for ln in truth] == [6, 4]            # one line per sequence
+
+
+def test_errors_per_frame_has_integer_frame_ticks(tmp_path, monkeypatch):
+    fig = _figure_of(monkeypatch, lambda: plots.plot_errors_per_frame(
+        [0.1, 0.5, 0.2, 0.3], [1.0, 2.0, 1.5, 1.2], tmp_path / "e.png"))
+    for a in fig.axes:
+        ticks = [x for x in a.get_xticks() if a.get_xlim()[0] <= x <= a.get_xlim()[1]]
+        assert ticks and all(float(x).is_integer() for x in ticks), ticks
