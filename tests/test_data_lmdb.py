@@ -423,3 +423,5 @@ def test_posenet_sizes_the_default_stretch_and_the_aspect_keeping_option(tmp_pat
         _, images, _, _ = read_all(out / "train_lmdb")
         assert images.shape[1:] == shape
         assert json.loads((out / "manifest.json").read_text())["resize"] == name
+    from posenet_euler.data.manifest import lmdb_name
+    assert (lmdb_name("fire"), lmdb_name("fire", resize="256")) == ("fire", "fire_short256")
