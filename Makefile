@@ -108,7 +108,7 @@ table1: $(STAMP)
 	      || $(MAKE) reproduce SCENE=$$s || exit 1; \
 	  fi; \
 	done,:)
-	$(CLI) table1 --runs $(RUNS)
+	$(CLI) table1 --runs $(RUNS) --results $(EXPERIMENTS)/table1/results.json
 
 sweep: $(STAMP) synth
 	$(CLI) sweep $(SCENE) --data $(DATA) --runs $(RUNS) --iterations $(SWEEP_ITERS) \

@@ -193,3 +193,16 @@ def test_the_data_kind_comes_from_the_manifest_and_scene_folder_not_the_name(tmp
     unk = rows[("PoseNet (quaternion) (unknown data, not the paper's)", "posenet_quaternion")]
     assert syn[3] == "30000 it., synthetic" and syn[7] == "—"
     assert unk[3] == "30000 it., unknown" and unk[7] == "—"
+
+
+def test_results_file_renders_the_printed_table(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    _summary(runs / "synthetic" / "posenet_euler_small")
+    res = tmp_path / "experiments" / "table1" / "results.json"
+    assert main(["table1", "--runs", str(runs), "--no-write", "--results", str(res)]) == 0
+    printed = capsys.readouterr().out
+    from posenet_euler.results import read_results
+    got = read_results(res)
+    assert got["meta"]["command"][1:3] == ["table1", "--runs"]
+    md = table1.table1_md(got)
+    assert md.startswith(printed) and "`posenet-euler table1 --runs" in md

@@ -15,6 +15,9 @@ def register(sub):
                    help="the paper's numbers (default: caffe_models/paper_table1.csv)")
     p.add_argument("--out", default=None, help="Markdown file to write (default: <runs>/table1.md)")
     p.add_argument("--no-write", action="store_true", help="print only")
+    p.add_argument("--results", metavar="PATH",
+                   help="also write the table with its provenance to PATH (make table1: "
+                        "experiments/table1/results.json)")
     p.set_defaults(func=run, _parser=p)
     return p
 
@@ -23,8 +26,14 @@ def run(args) -> int:
     from ..paper import table1
     from ..files import atomic_write
 
-    text = table1.build_table(args.runs, table1.load_paper(args.paper))
+    from ..results import Provenance, command_line, make_invocation, write_results
+    prov = Provenance(command_line(), {"runs": args.runs, "paper": args.paper},
+                      make_invocation("table1"))
+    parts = table1.table_rows(args.runs, table1.load_paper(args.paper))
+    text = table1.format_table(parts)
     print(text, end="")
+    if args.results:
+        write_results(args.results, {"table": parts}, prov)
     if not args.no_write:
         out = Path(args.out) if args.out else Path(args.runs) / "table1.md"
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -253,7 +253,8 @@ HEADER = ["Scene", "Method", "Run", "Trained (iterations, data)", "Test frames (
           "Δ median (ours − paper)", "Mean, paper", "Mean, ours", "Δ mean (ours − paper)"]
 
 
-def build_table(runs, paper: Paper | None = None) -> str:
+def table_rows(runs, paper: Paper | None = None) -> dict:
+    """The table's parts: ``title``, ``header``, ``rows`` (lists of cells) and ``notes``."""
     if not Path(runs).is_dir():
         raise ConfigError(f"{runs}: no such runs folder (make train writes runs/<scene>/<model>/; "
                           f"--runs names another)")
@@ -272,22 +273,35 @@ def build_table(runs, paper: Paper | None = None) -> str:
         rows += _scene_rows(pr.scene, pr, found.get(key, []) if key else [])
     for name in sorted(set(found) - used):
         rows += _scene_rows(name, None, found[name])
-    out = [f"Table 1 of Fang & Hu beside our runs in {Path(runs)}/ "
-           f"(errors in metres and degrees; Δ = ours − paper).", ""]
-    out.append("| " + " | ".join(HEADER) + " |")
-    out.append("|" + "|".join("---" for _ in HEADER) + "|")
-    out += ["| " + " | ".join(r) + " |" for r in rows]
-    out += ["", "Only the paper's nets trained on real data stand beside the paper's numbers; the "
-                "small nets and synthetic or unknown data are rows of their own, without paper "
-                "numbers or Δ. A run short of its solver's max_iter or of the test split's frames "
-                "is marked partial, without Δ."]
-    if paper.source or paper.notes:
-        out.append("")
+    notes = ["Only the paper's nets trained on real data stand beside the paper's numbers; the "
+             "small nets and synthetic or unknown data are rows of their own, without paper "
+             "numbers or Δ. A run short of its solver's max_iter or of the test split's frames "
+             "is marked partial, without Δ."]
     if paper.source:
-        out.append(f"Paper numbers: {paper.source}, as printed.")
-    out += [f"Note: {n}" for n in paper.notes]
+        notes.append(f"Paper numbers: {paper.source}, as printed.")
+    notes += [f"Note: {n}" for n in paper.notes]
+    return {"title": f"Table 1 of Fang & Hu beside our runs in {Path(runs)}/ "
+                     f"(errors in metres and degrees; Δ = ours − paper).",
+            "header": HEADER, "rows": rows, "notes": notes}
+
+
+def format_table(t: dict) -> str:
+    out = [t["title"], "", "| " + " | ".join(t["header"]) + " |",
+           "|" + "|".join("---" for _ in t["header"]) + "|"]
+    out += ["| " + " | ".join(r) + " |" for r in t["rows"]]
+    out += ["", t["notes"][0]] + ([""] + t["notes"][1:] if len(t["notes"]) > 1 else [])
     return "\n".join(out) + "\n"
 
 
+def build_table(runs, paper: Paper | None = None) -> str:
+    return format_table(table_rows(runs, paper))
+
+
+def table1_md(res: dict) -> str:
+    """README's Table 1 from ``experiments/table1/results.json`` (``make table1``; tools/docs.py)."""
+    from ..results import provenance_line
+    return format_table(res["table"]) + "\n" + provenance_line(res["meta"]) + "\n"
+
+
 __all__ = ["PAPER_CSV", "Paper", "PaperRow", "Run", "load_paper", "scan_runs", "build_table",
-           "method_of", "comparable"]
+           "method_of", "comparable", "table_rows", "format_table", "table1_md", "partial"]
