@@ -35,6 +35,8 @@ def main(argv=None) -> int:
         keep_freed_memory()
     parser = build_parser()
     args = parser.parse_args(argv)
+    # The command line as given (results files record it: posenet_euler.results.command_line).
+    args._argv = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
     prog = f"posenet-euler {args.command}"
     try:
         return int(args.func(args) or 0)

@@ -32,7 +32,7 @@ def register(sub):
 def run(args) -> int:
     from ..paper.demo import run_demo
     from ..results import Provenance, command_line, make_invocation
-    prov = Provenance(command_line(), {
+    prov = Provenance(command_line(argv=args._argv), {
         "scene": args.scene, "seed": args.seed, "beta": args.beta, "iterations": args.iterations,
         "gpu": args.gpu, "resume": args.resume,
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS")}, make_invocation("demo"))

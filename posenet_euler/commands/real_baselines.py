@@ -32,7 +32,8 @@ def run(args) -> int:
     from ..results import Provenance, command_line, make_invocation, write_results
 
     t0 = time.perf_counter()
-    prov = Provenance(command_line(), {"trainval": args.trainval, "scenes": args.scenes},
+    prov = Provenance(command_line(argv=args._argv),
+                      {"trainval": args.trainval, "scenes": args.scenes},
                       make_invocation("baselines"))
     scenes = args.scenes.split(",") if args.scenes else rb.SCENES
     doc = rb.build(args.trainval, scenes)

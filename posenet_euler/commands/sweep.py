@@ -37,7 +37,7 @@ def register(sub):
 def run(args) -> int:
     from ..paper.sweep import run_sweep
     from ..results import Provenance, command_line, make_invocation
-    prov = Provenance(command_line(), {k: v for k, v in vars(args).items()
+    prov = Provenance(command_line(argv=args._argv), {k: v for k, v in vars(args).items()
                                        if not k.startswith("_") and k != "func"},
                       make_invocation("sweep"))
     table, files = run_sweep(

@@ -27,7 +27,7 @@ def run(args) -> int:
     from ..files import atomic_write
 
     from ..results import Provenance, command_line, make_invocation, write_results
-    prov = Provenance(command_line(), {"runs": args.runs, "paper": args.paper},
+    prov = Provenance(command_line(argv=args._argv), {"runs": args.runs, "paper": args.paper},
                       make_invocation("table1"))
     parts = table1.table_rows(args.runs, table1.load_paper(args.paper))
     text = table1.format_table(parts)
