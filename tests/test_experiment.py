@@ -122,8 +122,14 @@ def test_demo_prints_both_losses_and_the_baseline(tiny, capsys):
 def test_sweep_writes_table_json_and_plot(tiny):
     data, runs = tiny
     assert main(["sweep", "synthetic", "--data", str(data), "--runs", str(runs), "--iterations", "1",
-                 "--betas", "1,10", "--w2", "1", "--workers", "1"]) == 0
+                 "--betas", "1,10", "--w2", "1", "--workers", "1",
+                 "--results", str(runs / "sweep_results.json")]) == 0
     res = json.loads((runs / "synthetic" / "sweep.json").read_text())
+    from posenet_euler.paper.sweep import sweep_md
+    from posenet_euler.results import read_results
+    kept = read_results(runs / "sweep_results.json")
+    assert kept["runs"] == res and kept["meta"]["command"][:3] == ["posenet-euler", "sweep", "synthetic"]
+    assert sweep_md(kept).startswith((runs / "synthetic" / "sweep.md").read_text())
     assert [(r["weight"], r["value"]) for r in res] == [
         ("beta", 1.0), ("beta", 10.0), ("w2", 1.0), ("Euler sequence YXZ", 1.0),
         ("EulerLoss (wrapped)", 1.0)]
