@@ -118,6 +118,7 @@ def demo_md(res: dict) -> str:
     """README's quick-start table from ``experiments/demo/results.json`` (tools/docs.py)."""
     from ..results import provenance_line
     rows = [(r["method"], r) for r in res["rows"]]
+    omp = (res["meta"].get("settings") or {}).get("omp_num_threads")
     return (experiment.comparison_table(rows, res["baseline"])
             + f"\n{res['test_frames']} test frames of scene '{res['scene']}'; "
-            + provenance_line(res["meta"]) + "\n")
+            + provenance_line(res["meta"]) + (f"; OMP_NUM_THREADS={omp}" if omp else "") + "\n")
