@@ -128,7 +128,8 @@ def plot_trajectory(true_xyz, pred_xyz, path, title: str | None = None, starts=(
     for k, (b, e) in enumerate(zip(bounds[:-1], bounds[1:])):
         a.plot(t[b:e, i], t[b:e, j], "-", lw=1.2, color="k",
                label=f"ground truth ({len(bounds) - 1} sequence(s))" if k == 0 else None)
-        a.plot(t[b, i], t[b, j], "o", ms=4, color="k", mfc="w")
+        a.plot(t[b, i], t[b, j], "o", ms=4, color="k", mfc="w",
+               label="first frame of a sequence" if k == 0 else None)
     a.plot(p[:, i], p[:, j], ".", ms=3, color="tab:red", alpha=0.8, label="predicted")
     a.set_xlabel(f"{names[i]} (m)")
     a.set_ylabel(f"{names[j]} (m)")
@@ -137,7 +138,7 @@ def plot_trajectory(true_xyz, pred_xyz, path, title: str | None = None, starts=(
     a.grid(alpha=0.3)
     a.legend(fontsize=8)
     a.set_title(f"{title or 'Trajectory'}: world {names[i]}-{names[j]} plane (the two axes of "
-                f"largest spread; ○ a sequence's first frame)", fontsize=9)
+                f"largest spread)", fontsize=9)
     return _save(fig, path)
 
 
