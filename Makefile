@@ -1,7 +1,8 @@
 # posenet-euler: every entry point of the project.
 #   make install            .venv with the package and its test extras
 #   make test               the whole test suite (CI runs this)
-#   make demo               synthetic scene -> LMDB -> both small nets -> comparison (CPU, minutes)
+#   make demo [ITERS=N] [RESUME=1]  synthetic scene -> LMDB -> both small nets -> comparison
+#                           (CPU, minutes) -> experiments/demo/results.json
 #   make lmdb SCENE=fire    LMDBs of a scene (Euler and quaternion labels, 455x256, mean image)
 #   make train SCENE=fire MODEL=posenet_euler [ITERS=N] [WEIGHTS=googlenet.caffemodel] [GPU=0]
 #                           [RESUME=1]  RESUME=1 continues the run from its latest snapshot
@@ -14,6 +15,7 @@
 #   make table1-proxy TRAINVAL=DIR  Table 1 proxy: synthetic room along the real trajectories
 #   make export MODEL=posenet_euler WEIGHTS=w.caffemodel ONNX=out.onnx [LMDB=data/lmdb/fire]
 #                           deploy net + weights -> ONNX (MODEL: a caffe_models name or a prototxt)
+#   make docs               renders README.md / docs/ tables from the committed results files
 #   make bench [ARGS=--compile]  benchmarks -> bench/results.json (budget 10 min on 2 cores)
 # ITERS overrides the solver's max_iter (the paper nets: 30000). CPU cost measured on 2 cores
 # (experiments/solver_readings.md): a full GoogLeNet paper net at batch 64 ~6.1 s/iteration
@@ -37,6 +39,8 @@ REPRODUCE ?=
 JOBS     ?= $(shell $(PYTHON) -c 'import os; print(len(os.sched_getaffinity(0)))' 2>/dev/null || echo 2)
 DATA     ?= data
 RUNS     ?= runs
+# Results files with provenance (posenet_euler/results.py); `make docs` renders README from them.
+EXPERIMENTS ?= experiments
 # β of PoseNet's quaternion loss per scene (caffe_models/README.md: none is published per scene;
 # PoseNet's released prototxt uses 500, inside its indoor 120-750 and outdoor 250-2000 ranges).
 BETA_DEFAULT    ?= 500
@@ -54,10 +58,10 @@ GPUFLAG = $(if $(GPU),--gpu "$(GPU)")
 ITERFLAG = $(if $(ITERS),--iterations "$(ITERS)")
 
 .PHONY: help install test test-fast demo synth lmdb train reproduce table1 sweep bench clean \
-        baselines table1-proxy export
+        baselines table1-proxy export docs
 
 help:
-	@sed -n '2,22p' Makefile
+	@sed -n '2,24p' Makefile
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/pip install -q pip==26.3
@@ -80,7 +84,8 @@ $(DATA)/7scenes/synthetic/TrainSplit.txt: | $(STAMP)
 synth: $(DATA)/7scenes/synthetic/TrainSplit.txt
 
 demo: $(STAMP) synth
-	$(CLI) demo --data "$(DATA)" --runs "$(RUNS)" --beta "$(BETA_synthetic)" $(GPUFLAG) $(ITERFLAG)
+	$(CLI) demo --data "$(DATA)" --runs "$(RUNS)" --beta "$(BETA_synthetic)" $(GPUFLAG) $(ITERFLAG) \
+	    $(if $(RESUME),--resume) --results "$(EXPERIMENTS)/demo/results.json"
 
 lmdb: $(STAMP) $(if $(filter synthetic,$(SCENE)),synth)
 	$(CLI) lmdb "$(SCENE)" --data "$(DATA)" --layout euler,quaternion
@@ -106,17 +111,17 @@ table1: $(STAMP)
 	      || $(MAKE) reproduce SCENE=$$s || exit 1; \
 	  fi; \
 	done,:)
-	$(CLI) table1 --runs "$(RUNS)"
+	$(CLI) table1 --runs "$(RUNS)" --results "$(EXPERIMENTS)/table1/results.json"
 
 sweep: $(STAMP) synth
 	$(CLI) sweep "$(SCENE)" --data "$(DATA)" --runs "$(RUNS)" --iterations "$(SWEEP_ITERS)" \
-	    --betas "$(SWEEP_BETAS)" --w2 "$(SWEEP_W2)" $(GPUFLAG)
+	    --betas "$(SWEEP_BETAS)" --w2 "$(SWEEP_W2)" $(GPUFLAG) --results "$(EXPERIMENTS)/sweep/results.json"
 
 # PoseNet's 7-Scenes split files (<scene>_{train,val}.txt; poses only): runs/real_baselines.{json,md}
 TRAINVAL ?=
 baselines: $(STAMP)
 	@test -n "$(TRAINVAL)" || { echo "make baselines: set TRAINVAL=DIR, the folder of PoseNet's <scene>_train.txt / <scene>_val.txt"; exit 2; }
-	$(CLI) real-baselines "$(TRAINVAL)" --out "$(RUNS)"
+	$(CLI) real-baselines "$(TRAINVAL)" --out "$(RUNS)" --results "$(EXPERIMENTS)/real_baselines/results.json"
 
 # Synthetic appearance, real motion: data/proxy/ (renders, LMDBs) and runs/proxy/ (runs, table).
 PROXY_EVERY ?= 2
@@ -133,7 +138,11 @@ LMDB     ?=
 DEPLOY = $(if $(filter %.prototxt,$(MODEL)),$(MODEL),caffe_models/$(MODEL)/deploy.prototxt)
 export: $(STAMP)
 	@test -n "$(WEIGHTS)" -a -n "$(ONNX)" || { echo "make export: set WEIGHTS=… and ONNX=…"; exit 2; }
-	$(CLI) export --model $(DEPLOY) --weights $(WEIGHTS) --onnx $(ONNX) $(if $(LMDB),--lmdb $(LMDB))
+	$(CLI) export --model "$(DEPLOY)" --weights "$(WEIGHTS)" --onnx "$(ONNX)" $(if $(LMDB),--lmdb "$(LMDB)")
+
+# Every table of numbers in README.md and docs/ from its results file (tests/test_docs.py checks).
+docs: $(STAMP)
+	$(PY) tools/docs.py
 
 bench: $(STAMP)
 	$(PY) bench/run.py $(ARGS)

@@ -63,6 +63,8 @@ def main(argv=None) -> int:
         _no_working_directory_imports()
     parser = build_parser()
     args = parser.parse_args(argv)
+    # The command line as given (results files record it: posenet_euler.results.command_line).
+    args._argv = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
     prog = f"posenet-euler {args.command}"
     empty = next((k for k in PATH_FLAGS if getattr(args, k, None) == ""), None)
     if empty:       # "" would become "." ("is a directory"), or be skipped as not given
