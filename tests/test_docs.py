@@ -81,7 +81,7 @@ def test_make_command_reads_what_make_runs():
     assert words[words.index("--iterations") + 1] == "8" and "--resume" in words
     assert words[words.index("--results") + 1] == "experiments/demo/results.json"
     base = docs.make_command("baselines", {"TRAINVAL": "/x y"})
-    assert base[:3] == ["posenet-euler", "real-baselines", "/x"]   # make splits it as the shell
+    assert base[:3] == ["posenet-euler", "real-baselines", "/x y"]   # the recipe quotes it
 
 
 @needs_make

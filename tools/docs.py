@@ -132,8 +132,9 @@ def results_files(root: Path = REPO) -> list[str]:
 
 
 def make_command(target: str, variables: dict, root: Path = REPO) -> list[str]:
-    """The posenet-euler command that ``make TARGET VARS…`` runs today (``make -n``; the venv
-    and the synthetic scene taken as made): its arguments after ``-m posenet_euler``."""
+    """The command that ``make TARGET VARS…`` runs today (``make -n``; the venv and the synthetic
+    scene taken as made): ``posenet-euler`` and its arguments after ``-m posenet_euler``, or
+    ``python`` and a script's path and arguments (``make bench``)."""
     out = subprocess.run(["make", "-n", "-s", "-o", ".venv/.installed", "-o", "synth",
                           "--no-print-directory", target,
                           *(f"{k}={v}" for k, v in variables.items())],
@@ -143,6 +144,8 @@ def make_command(target: str, variables: dict, root: Path = REPO) -> list[str]:
         words = shlex.split(line)
         if "posenet_euler" in words and "-m" in words:
             return ["posenet-euler", *words[words.index("posenet_euler") + 1:]]
+        if words and re.fullmatch(r"(.*/)?python3?", words[0]):     # a script: bench/run.py
+            return ["python", *words[1:]]
     raise ValueError(f"make -n {target} runs no posenet-euler command:\n{out.stdout}{out.stderr}")
 
 
