@@ -240,9 +240,11 @@ def check_output_folder(folder, what: str = "output folder") -> None:
     while not os.path.lexists(probe) and probe != probe.parent:
         probe = probe.parent
     if not os.path.isdir(probe):
-        raise OutputError(f"{folder}: cannot write the {what}: {probe} is not a folder")
+        raise OutputError(f"{folder}: cannot create the {what}: {probe} is not a folder; "
+                          "nothing was written")
     if not can_create_in(probe):
-        raise OutputError(f"{folder}: cannot write the {what}: {probe} is not writable")
+        raise OutputError(f"{folder}: cannot create the {what}: {probe} is not writable; "
+                          "nothing was written")
 
 
 def near_candidates(path: str | os.PathLike, source: str | os.PathLike | None,

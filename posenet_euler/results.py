@@ -96,10 +96,28 @@ class Provenance:
                 "load": {"start": self.load_start, "end": load_now(), "cpus": os.cpu_count()}}
 
 
+def run_by_make(target: str) -> bool:
+    """This process is a recipe of ``make TARGET``: its parent (or the shell make started for
+    the recipe, then its parent) is make, and make's command line names the target.  MAKELEVEL
+    alone is not enough: ``make test`` passes it to every test that calls a command in-process."""
+    pid = os.getppid()
+    for _ in range(2):
+        try:
+            comm = Path(f"/proc/{pid}/comm").read_text().strip()
+            if comm in ("make", "gmake"):
+                args = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+                return target in args.split("\0")[1:]
+            stat = Path(f"/proc/{pid}/stat").read_text()
+            pid = int(stat.rsplit(")", 1)[1].split()[1])     # the parent's parent
+        except (OSError, ValueError, IndexError):
+            return False
+    return False
+
+
 def make_invocation(target: str) -> dict | None:
     """``{"target": target, "vars": {...}}`` when make runs this command (MAKELEVEL is set): the
     variables given on make's command line, which GNU make passes on in MAKEFLAGS after ``--``."""
-    if not os.environ.get("MAKELEVEL"):
+    if not os.environ.get("MAKELEVEL") or not run_by_make(target):
         return None
     flags = os.environ.get("MAKEFLAGS", "")
     assigned = flags.split(" -- ", 1)[1] if " -- " in flags else ""

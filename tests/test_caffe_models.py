@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from posenet_euler import log
 from posenet_euler.caffe.io import read_net_param, read_solver_param
@@ -96,7 +97,12 @@ def test_shipped_solver_trains_with_its_own_data_layers(workdir, model, solver, 
     prefix = read_solver_param(MODELS / model / solver).snapshot_prefix
     # As in Caffe, the snapshot folder must exist (the model card's command makes it).
     (workdir / prefix).parent.mkdir(parents=True, exist_ok=True)
-    assert main(["train", "--solver", rel, "--iterations", "1"]) == 0
+    # PoseNet's released solver says solver_mode: GPU; on a machine without CUDA that is refused,
+    # as Caffe refuses it, until the user says CPU (tests/test_reliability_setup.py).
+    param = read_solver_param(MODELS / model / solver)
+    cpu = (["--cpu-procs", "1"] if param.HasField("solver_mode") and param.solver_mode == param.GPU
+           and not torch.cuda.is_available() else [])
+    assert main(["train", "--solver", rel, "--iterations", "1", *cpu]) == 0
     text = logbuf.getvalue()
     assert "Optimization Done." in text
     losses = [float(v) for v in

@@ -4,7 +4,10 @@ from __future__ import annotations
 import importlib.util
 import json
 import re
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -96,15 +99,28 @@ def test_a_results_file_whose_iterations_differ_from_the_makefile_is_stale(tmp_p
     assert "--iterations 5" in bad and "--iterations 8" in bad
 
 
-def test_make_invocation_reads_the_command_line_variables(monkeypatch):
+def test_make_invocation_reads_the_command_line_variables(monkeypatch, tmp_path):
     monkeypatch.delenv("MAKELEVEL", raising=False)
     assert make_invocation("demo") is None
+    # MAKELEVEL and MAKEFLAGS alone (what `make test` passes to every test) are not make running
+    # this command: a results file written in-process under `make test` names no make target.
     monkeypatch.setenv("MAKELEVEL", "1")
-    monkeypatch.setenv("MAKEFLAGS", "s -- RESUME=1 ITERS=8 TRAINVAL=/a\\ b")
-    assert make_invocation("demo") == {"target": "demo",
-                                       "vars": {"RESUME": "1", "ITERS": "8", "TRAINVAL": "/a b"}}
-    monkeypatch.setenv("MAKEFLAGS", "s")
-    assert make_invocation("demo") == {"target": "demo", "vars": {}}
+    monkeypatch.setenv("MAKEFLAGS", "s -- RESUME=1")
+    assert make_invocation("demo") is None
+    if shutil.which("make") is None:
+        pytest.skip("make is not installed")
+    monkeypatch.delenv("MAKELEVEL")
+    monkeypatch.delenv("MAKEFLAGS")
+    (tmp_path / "Makefile").write_text(
+        "demo:\n\t@" + sys.executable + " -c 'import json; from posenet_euler.results import "
+        "make_invocation as m; print(json.dumps([m(\"demo\"), m(\"other\")]))'\n")
+    out = subprocess.run(["make", "-s", "demo", "RESUME=1", "ITERS=8", "TRAINVAL=/a b"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert out.returncode == 0, out.stderr
+    demo, other = json.loads(out.stdout)
+    assert demo == {"target": "demo", "vars": {"RESUME": "1", "ITERS": "8", "TRAINVAL": "/a b"}}
+    assert other is None                        # make runs target demo, not other
 
 
 def test_results_file_round_trip_and_a_file_without_meta_is_refused(tmp_path):

@@ -1,5 +1,8 @@
 """The experiment driver: run / baseline / demo / sweep / predict on a tiny 7-Scenes-layout scene."""
 import json
+import os
+import shlex
+import signal
 
 import numpy as np
 import pytest
@@ -251,10 +254,10 @@ def test_ctrl_c_says_where_it_stopped_and_resume_continues_bitwise(tiny):
 
 
 def test_resume_command_names_make_when_make_started_the_run(monkeypatch):
-    monkeypatch.setenv("MAKELEVEL", "1")
+    monkeypatch.setattr(experiment, "run_by_make", lambda target: target == "train")
     assert experiment.resume_command("fire", "posenet_euler", iterations=500) == \
         "make train SCENE=fire MODEL=posenet_euler ITERS=500 RESUME=1"
-    monkeypatch.delenv("MAKELEVEL")
+    monkeypatch.setattr(experiment, "run_by_make", lambda target: False)
     assert experiment.resume_command("fire", "posenet_euler", runs="r") == \
         "posenet-euler run fire --model posenet_euler --runs r --resume"
 
@@ -290,25 +293,30 @@ def test_demo_ctrl_c_names_make_demo_resume_and_resume_reaches_the_table(tiny, m
     results = runs / "results.json"
     argv = ["demo", "--data", str(data), "--runs", str(runs), "--iterations", "6",
             "--workers", "1", "--results", str(results)]
-    env = {**_env(), "MAKELEVEL": "1", "MAKEFLAGS": " -- ITERS=6"}     # as `make demo ITERS=6`
-    proc = subprocess.Popen([sys.executable, "-m", "posenet_euler", *argv], env=env,
-                            stderr=subprocess.PIPE, text=True)
+    # As `make demo ITERS=6` runs it (a Makefile of the test's own, the demo its recipe), stopped
+    # as Ctrl-C stops it: SIGINT to the child's own process group (make and the demo), never to
+    # the test process.
+    (runs.parent / "Makefile").write_text(
+        "demo:\n\texec " + " ".join(shlex.quote(a) for a in
+                                     [sys.executable, "-m", "posenet_euler", *argv]) + "\n")
+    proc = subprocess.Popen(["make", "-s", "demo", "ITERS=6"], env=_env(), cwd=runs.parent,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
     lines = []
     try:
         deadline = time.monotonic() + 200
         for line in proc.stderr:
             lines.append(line)
             if "] Iteration 0 (" in line:
-                proc.send_signal(signal.SIGINT)          # the child only
+                os.killpg(proc.pid, signal.SIGINT)       # the child's group only
                 break
             assert time.monotonic() < deadline, "".join(lines)
         _, rest = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
-            proc.kill()
+            os.killpg(proc.pid, signal.SIGKILL)
     err = "".join(lines) + rest
-    assert proc.returncode == 130, err[-2000:]
-    last = err.strip().splitlines()[-1]
+    assert proc.returncode != 0, err[-2000:]         # make reports the interrupted recipe
+    last = next(ln for ln in err.splitlines() if ln.startswith("posenet-euler demo: Stopped"))
     assert re.match(r"posenet-euler demo: Stopped at iteration \d of 6; snapshot \S+; resume with: "
                     r"make demo ITERS=6 RUNS=\S+ DATA=\S+ RESUME=1 \(log: ", last), last
     euler, quat = runs / "synthetic" / "posenet_euler_small", runs / "synthetic" / "posenet_quaternion_small"

@@ -61,7 +61,7 @@ def test_eval_checks_its_output_folder_before_evaluating(tmp_path):
     # model, weights and LMDB do not exist: the output folder is what is checked first.
     (r,) = cli_cases([["eval", "--model", "m.prototxt", "--weights", "w.caffemodel", "--lmdb",
                        "nolmdb", "--out", "afile/results"]], tmp_path)
-    assert "afile/results: cannot write the evaluation results: afile is not a folder" in \
+    assert "afile/results: cannot create the output folder: afile is not a folder; nothing was written" in \
         error_line(r)
     assert tree_hashes(tmp_path) == before
 
@@ -77,9 +77,10 @@ def test_makefile_quotes_its_variables():
 
 
 def test_resume_command_quotes_what_it_prints(monkeypatch):
-    monkeypatch.delenv("MAKELEVEL", raising=False)
+    from posenet_euler.paper import experiment
+    monkeypatch.setattr(experiment, "run_by_make", lambda target: False)
     assert resume_command("my scene", "posenet_euler", runs="r s") == \
         "posenet-euler run 'my scene' --model posenet_euler --runs 'r s' --resume"
-    monkeypatch.setenv("MAKELEVEL", "1")
+    monkeypatch.setattr(experiment, "run_by_make", lambda target: target == "train")
     assert resume_command("my scene", "posenet_euler") == \
         "make train SCENE='my scene' MODEL=posenet_euler RESUME=1"

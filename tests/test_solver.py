@@ -298,14 +298,12 @@ _SIGNAL_CHILD = r"""
 import os, signal, sys
 from posenet_euler.solver.signals import SignalHandler
 with SignalHandler("stop", "snapshot") as h:
-    seen = [h.requested_action().value]
-    print("ready", flush=True)
-    for line in sys.stdin:              # the parent signals this process, then writes a line
-        seen.append(h.requested_action().value)
-        seen.append(h.requested_action().value)
-        if len(seen) == 5:
-            break
-print(" ".join(seen), flush=True)
+    print("ready", h.requested_action().value, flush=True)
+    # The parent signals this process, then writes a line and waits for the answer (the kernel
+    # delivers the signal before the read returns, so its handler has run by then).
+    for _ in range(2):
+        sys.stdin.readline()
+        print(h.requested_action().value, h.requested_action().value, flush=True)
 """
 
 
@@ -321,17 +319,19 @@ def test_signal_handler_maps_signals_to_actions():
                          stdout=subprocess.PIPE, text=True,
                          env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])})
     try:
-        assert p.stdout.readline().strip() == "ready"
+        ready, first = p.stdout.readline().split()
+        assert ready == "ready"
+        out = [first]
         for signum in (signal.SIGHUP, signal.SIGTERM):
             p.send_signal(signum)
-            time.sleep(0.2)
             p.stdin.write("next\n")
             p.stdin.flush()
-        out, _ = p.communicate(timeout=30)
+            out += p.stdout.readline().split()      # one answer per line: no read-ahead race
+        p.communicate(timeout=30)
     finally:
         if p.poll() is None:
             p.kill()
-    assert out.split() == ["none", "snapshot", "none", "stop", "none"]
+    assert out == ["none", "snapshot", "none", "stop", "none"]
 
 
 @pytest.mark.parametrize("text, match", [

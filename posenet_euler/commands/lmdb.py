@@ -70,22 +70,10 @@ def register(sub) -> None:
     p.set_defaults(func=run, _parser=p)
 
 
-def load(args):
-    """The scene with the poses of ``--labels``."""
-    from ..data import trainval
-    from ..errors import ConfigError
-
-    src = args.labels or ["pose.txt"]
-    if src[0] == "pose.txt" and len(src) == 1:
-        return scenes.load_scene(args.scene, args.data)
-    if src[0] == trainval.SOURCE and len(src) == 2:
-        return trainval.load_trainval_scene(args.scene, src[1], args.data)
-    raise ConfigError(f"--labels {' '.join(src)}: use 'pose.txt' or '{trainval.SOURCE} DIR'")
-
-
 def run(args) -> int:
     from ..data.builds import ensure_builds
-    scene = load(args)
+    from ..data.trainval import load_labelled_scene
+    scene = load_labelled_scene(args.scene, args.data, args.labels)
     opts = lmdb_writer.BuildOptions(resize=args.resize, encoded=args.encoded,
                                     workers=args.workers, seed=args.seed,
                                     progress=not args.quiet, euler_seq=args.euler_seq,

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import log
-from ..errors import DataError
+from ..errors import ConfigError, DataError
 from ..pose import geometry
 from ..inputs import check_input, read_input
 from .scenes import SPLIT_LIMIT, Frame, Scene, data_root, posenet_pose_lines, read_pose_matrix
@@ -189,3 +189,15 @@ def check_pose_files(scene: Scene) -> dict | None:
     return {"frames": len(true_T), "max_position_m": float(t_err.max()),
             "max_rotation_deg": float(r_err.max()), "agrees": ok,
             "tolerance": {"position_m": POSE_CHECK_TOL_M, "rotation_deg": POSE_CHECK_TOL_DEG}}
+
+
+def load_labelled_scene(name: str, data, labels: list[str] | None) -> Scene:
+    """The scene with the poses ``lmdb --labels`` names: its own ``pose.txt`` files (the
+    default) or ``posenet-trainval DIR`` (PoseNet's split files, this module)."""
+    from .scenes import load_scene
+    src = labels or ["pose.txt"]
+    if src == ["pose.txt"]:
+        return load_scene(name, data)
+    if src[0] == SOURCE and len(src) == 2:
+        return load_trainval_scene(name, src[1], data)
+    raise ConfigError(f"--labels {' '.join(src)}: use 'pose.txt' or '{SOURCE} DIR'")

@@ -19,6 +19,7 @@ from pathlib import Path
 from .. import log
 from ..caffe.io import read_solver_param
 from ..files import atomic_write
+from ..results import run_by_make
 from . import experiment
 from .baseline import mean_pose_baseline
 from .run_folder import record_resume
@@ -32,7 +33,7 @@ SUMMARY_KEYS = ("frames", "median_position_m", "median_orientation_deg", "mean_p
 def demo_resume_command(iterations: int | None = None, runs="runs", data="data",
                         gpu: str | None = None) -> str:
     """``make demo RESUME=1`` (with the same ITERS/GPU/RUNS/DATA) under make, else the CLI's."""
-    if os.environ.get("MAKELEVEL"):
+    if run_by_make("demo"):
         extra = "".join(f" {k}={v}" for k, v, d in (
             ("ITERS", iterations, None), ("GPU", gpu, None), ("RUNS", runs, "runs"),
             ("DATA", data, "data")) if v not in (None, "") and str(v) != str(d))

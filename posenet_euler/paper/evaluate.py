@@ -211,7 +211,7 @@ def evaluate_to(out, model, weights, lmdb, *, plots: bool = True, mc_samples: in
         from . import bayesian
         mc = bayesian.MCDropout(mc_samples)
     out = Path(out) if out else Path(str(weights).split(",")[0]).resolve().parent
-    check_output_folder(out, "evaluation results")    # before every frame, not after
+    check_output_folder(out)    # before every frame, not after
     res = evaluate(model, weights, lmdb, predict=mc, **kw)
     if mc:
         bayesian.write_uncertainty(res, mc, out, plots)

@@ -27,6 +27,7 @@ from .. import log
 from ..caffe.io import read_net_param, read_solver_param
 from ..errors import ConfigError, TrainingStopped, UsageError
 from ..files import atomic_write
+from ..results import run_by_make
 from .run_folder import Run, data_kind, git_commit, record_resume, set_aside
 
 DEFAULT_RESIZE = "455x256"
@@ -270,10 +271,10 @@ def evaluate_run(run: Run, weights: Path | None = None, gpu: str | None = None,
 
 def resume_command(scene: str, model: str, tag: str | None = None, runs="runs",
                    data="data", iterations: int | None = None, gpu: str | None = None) -> str:
-    """The command that resumes a run: ``make train ... RESUME=1`` when make started it (make
-    sets MAKELEVEL), else ``posenet-euler run ... --resume``."""
+    """The command that resumes a run: ``make train ... RESUME=1`` when ``make train`` started
+    it, else ``posenet-euler run ... --resume``."""
     q = shlex.quote      # a scene or folder with a space stays one argument when pasted
-    if os.environ.get("MAKELEVEL"):
+    if run_by_make("train"):
         extra = "".join(f" {k}={q(str(v))}" for k, v in (("ITERS", iterations), ("GPU", gpu))
                         if v is not None and v != "")
         extra += "".join(f" {k}={q(str(v))}" for k, v, d in (("RUNS", runs, "runs"),
