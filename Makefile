@@ -12,6 +12,8 @@
 #   make sweep              β / w2 sensitivity of both losses (small nets)
 #   make baselines TRAINVAL=DIR   mean pose, oracle, Euler statistics of PoseNet's 7-Scenes splits
 #   make table1-proxy TRAINVAL=DIR  Table 1 proxy: synthetic room along the real trajectories
+#   make proxy-study TRAINVAL=DIR [MODEL=paper]  the proxy over 3 seeds, Adam and AdaGrad, newer
+#                           losses (resumable; experiments/proxy_study/results.json)
 #   make bench [ARGS=--compile]  benchmarks -> bench/results.json (~4 min on 2 cores)
 # ITERS overrides the solver's max_iter (the paper nets: 30000). CPU cost measured on 2 cores
 # (experiments/solver_readings.md): a full GoogLeNet paper net at batch 64 ~6.1 s/iteration
@@ -51,7 +53,7 @@ GPUFLAG = $(if $(GPU),--gpu $(GPU))
 ITERFLAG = $(if $(ITERS),--iterations $(ITERS))
 
 .PHONY: help install test test-fast demo synth lmdb train reproduce table1 sweep bench clean \
-        baselines table1-proxy
+        baselines table1-proxy proxy-study proxy-need-trainval
 
 help:
 	@sed -n '2,20p' Makefile
@@ -115,15 +117,29 @@ baselines: $(STAMP)
 	@test -n "$(TRAINVAL)" || { echo "make baselines: set TRAINVAL=DIR, the folder of PoseNet's <scene>_train.txt / <scene>_val.txt"; exit 2; }
 	$(CLI) real-baselines $(TRAINVAL) --out $(RUNS)
 
-# Synthetic appearance, real motion: data/proxy/ (renders, LMDBs) and runs/proxy/ (runs, table).
+# Synthetic appearance, real motion: data/proxy/ (renders, LMDBs), runs/proxy_study/ (one run
+# folder a cell) and the ledger experiments/proxy_study/results.json, which both targets resume
+# (complete cells, renders and LMDBs are skipped; RESUME=1 is the same as a plain re-run).
+# table1-proxy is the study's 1-seed Adam subset (Euler ZYX, quaternion β 500, Office's YZX check).
+# MODEL=paper runs the study's cells with the paper's GoogLeNet nets (AdaGrad as shipped).
 PROXY_EVERY ?= 2
 PROXY_ITERS ?= 1500
-PROXY_SEQ_CHECK ?= YZX
-table1-proxy: $(STAMP)
-	@test -n "$(TRAINVAL)" || { echo "make table1-proxy: set TRAINVAL=DIR, the folder of PoseNet's <scene>_train.txt / <scene>_val.txt"; exit 2; }
-	$(CLI) table1-proxy $(TRAINVAL) --data $(DATA)/proxy --runs $(RUNS)/proxy \
-	    --every $(PROXY_EVERY) --iterations $(PROXY_ITERS) --beta $(BETA_DEFAULT) \
-	    $(if $(PROXY_SEQ_CHECK),--seq-check $(PROXY_SEQ_CHECK))
+PROXY_SEEDS ?= 0,1,2
+PROXY_SCENES ?= chess,fire,heads,office,pumpkin,redkitchen,stairs
+PROXY_METHODS ?= euler,euler_yzx,quaternion,quaternion_learned,euler_learned,rot6d
+PROXY_SOLVERS ?= adam,adagrad
+PROXY_ADAGRAD ?=
+PROXY_MODEL = $(if $(filter paper,$(MODEL)),paper,small)
+PROXY_FLAGS = --every $(PROXY_EVERY) --iterations $(PROXY_ITERS) --data $(DATA)/proxy
+proxy-need-trainval:
+	@test -n "$(TRAINVAL)" || { echo "make $(MAKECMDGOALS): set TRAINVAL=DIR, the folder of PoseNet's <scene>_train.txt / <scene>_val.txt"; exit 2; }
+table1-proxy: $(STAMP) proxy-need-trainval
+	$(CLI) table1-proxy $(TRAINVAL) $(PROXY_FLAGS) --runs $(RUNS)/proxy_study --make table1-proxy
+proxy-study: $(STAMP) proxy-need-trainval
+	$(CLI) proxy-study $(TRAINVAL) $(PROXY_FLAGS) --runs $(RUNS)/proxy_study \
+	    --scenes $(PROXY_SCENES) --seeds $(PROXY_SEEDS) --model $(PROXY_MODEL) \
+	    $(if $(filter paper,$(MODEL)),--solvers adagrad --out experiments/proxy_study/paper/results.json,--methods $(PROXY_METHODS) --solvers $(PROXY_SOLVERS)) \
+	    $(PROXY_ADAGRAD) --make proxy-study
 
 bench: $(STAMP)
 	$(PY) bench/run.py $(ARGS)

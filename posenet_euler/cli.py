@@ -5,14 +5,15 @@ import argparse
 import sys
 
 from .commands import (baseline, demo, eval, lmdb, plot_log, poses, predict, real_baselines, run,
-                       sweep, synth, table1, table1_proxy, test, time, train)
+                       proxy_study, sweep, synth, table1, table1_proxy, test, time,
+                       train)
 from .errors import PosenetEulerError, TrainingStopped, UsageError
 from .files import describe_os_error
 
 # The command table, in --help order; each module has register(subparsers) and imports what it
 # needs only when it runs, so `posenet-euler --help` stays fast.
 COMMANDS = (train, test, time, lmdb, synth, run, baseline, demo, sweep, eval, table1, predict,
-            plot_log, poses, real_baselines, table1_proxy)
+            plot_log, poses, real_baselines, table1_proxy, proxy_study)
 
 
 def build_parser() -> argparse.ArgumentParser:

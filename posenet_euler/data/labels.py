@@ -81,23 +81,25 @@ def split_label(vec, layout: str) -> tuple[np.ndarray, np.ndarray]:
 
 def quat_of_rotation(rot, convention: EulerConvention | None = None, dataset: str = "7scenes",
                      where: str = "labels") -> np.ndarray:
-    """(..., 3) Euler angles under ``convention`` (default: :func:`conventions.for_dataset`) or
+    """(..., 3) Euler angles under ``convention`` (default: :func:`conventions.for_dataset`),
     (..., 4) quaternions as the quaternion layout stores them (the dataset's own: Cambridge
-    world-to-camera) -> (..., 4) unit quaternions (w, x, y, z), w >= 0, of the camera-to-world
+    world-to-camera) or (..., 6) 6-D rotations of those quaternions' rotation (a net trained with
+    ``Rotation6DLoss`` on the quaternion layout; :func:`geometry.rot6d_to_quat`) -> (..., 4) unit
+    quaternions (w, x, y, z), w >= 0, of the camera-to-world
     rotation. DataError naming ``where`` for any other width or a zero quaternion."""
     r = np.asarray(rot, dtype=np.float64)
     try:
         if r.shape[-1] == 3:
             return (convention or for_dataset(dataset)).quat_from_label(r)
-        if r.shape[-1] == 4:
-            q = geometry.normalize_quat(r)
+        if r.shape[-1] in (4, 6):
+            q = geometry.normalize_quat(r) if r.shape[-1] == 4 else geometry.rot6d_to_quat(r)
             if dataset == "cambridge":
                 q = geometry.normalize_quat(q * np.array([1.0, -1.0, -1.0, -1.0]))
             return q
     except ValueError as exc:
         raise DataError(f"{where}: {exc}") from None
-    raise DataError(f"{where}: {r.shape[-1]} orientation values; expected 3 (Euler angles) or 4 "
-                    f"(a quaternion)")
+    raise DataError(f"{where}: {r.shape[-1]} orientation values; expected 3 (Euler angles), 4 "
+                    f"(a quaternion) or 6 (a 6-D rotation)")
 
 
 def label_pose(vec, layout: str, convention: EulerConvention | None = None,

@@ -9,6 +9,7 @@ from . import (  # noqa: F401  (imported for their @register side effect)
     data,
     dummy_data,
     extensions,
+    extensions_pose,
     hdf5_data,
     image_data,
     input,

@@ -166,10 +166,10 @@ def evaluate(model, weights, lmdb, *, label: str | None = None, mean=None, no_me
         layout = {6: "euler", 7: "quaternion"}.get(labels.shape[1])
         if layout is None:
             raise DataError(f"{lmdb}: labels have {labels.shape[1]} floats; give --label")
-    if rots.shape[1] not in (3, 4):
+    if rots.shape[1] not in (3, 4, 6):
         raise NetError(f"blob '{rot_name}' has {rots.shape[1]} values per frame; expected 3 "
-                       f"(Euler) or 4 (quaternion)")
-    pred_kind = "euler" if rots.shape[1] == 3 else "quaternion"
+                       f"(Euler), 4 (quaternion) or 6 (6-D rotation)")
+    pred_kind = {3: "euler", 4: "quaternion", 6: "rot6d"}[rots.shape[1]]
     bad = ~np.all(np.isfinite(np.concatenate([pos, rots], 1)), axis=1)
     if bad.any():
         raise DataError(f"net output is not finite for {int(bad.sum())} frame(s), first key "

@@ -120,8 +120,8 @@ def _pose_text(T) -> str:
 
 
 def _render_task(task):
-    path, pose = task
-    img = render_frame(pose, SIZE[0], SIZE[1], scale=RENDER_SCALE)
+    path, pose, size, scale = task
+    img = render_frame(pose, size[0], size[1], scale=scale)
     if not cv2.imwrite(path, img[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1]):
         raise OSError(f"proxy: could not write {path}")
 
@@ -130,9 +130,11 @@ def _worker_init():
     cv2.setNumThreads(1)
 
 
-def render_proxy_scene(scene: str, trainval_dir, out, every: int = 1, workers: int = 2) -> dict:
+def render_proxy_scene(scene: str, trainval_dir, out, every: int = 1, workers: int = 2,
+                       size: tuple[int, int] = SIZE, render_scale: float = RENDER_SCALE) -> dict:
     """Render ``scene``'s real trajectories (every ``every``-th frame of each split file) into
-    the 7-Scenes folder ``out``; returns (and writes as ``proxy.json``) what was done."""
+    the 7-Scenes folder ``out`` at ``size`` (width, height; ray-cast at ``render_scale`` times
+    that); returns (and writes as ``proxy.json``) what was done."""
     t0 = time.perf_counter()
     out = Path(out)
     sc = trainval.load_trainval_scene(scene, trainval_dir, images=False, every=every)
@@ -154,7 +156,7 @@ def render_proxy_scene(scene: str, trainval_dir, out, every: int = 1, workers: i
             img = tmp / f.name
             img.parent.mkdir(exist_ok=True)
             img.with_name(img.name.replace(".color.png", ".pose.txt")).write_text(_pose_text(Tw))
-            tasks.append((str(img), Th))
+            tasks.append((str(img), Th, tuple(size), render_scale))
         for split, name in (("train", "TrainSplit.txt"), ("test", "TestSplit.txt")):
             seqs = sorted({f.name.split("/")[0] for f in sc.frames[split]})
             (tmp / name).write_text("".join(f"sequence{int(s[4:])}\n" for s in seqs))
@@ -167,7 +169,7 @@ def render_proxy_scene(scene: str, trainval_dir, out, every: int = 1, workers: i
                 for _ in pool.imap_unordered(_render_task, tasks, chunksize=16):
                     pass
         info = {"scene": scene, "every": every, "frames": {s: len(sc.frames[s]) for s in sc.frames},
-                "size": list(SIZE), "render_scale": RENDER_SCALE, "hall_scale": HALL_SCALE,
+                "size": list(size), "render_scale": render_scale, "hall_scale": HALL_SCALE,
                 "placement_A": place["A"].tolist(), "violations": place["violations"],
                 "checked": place["checked"], "split_files": {k: str(v) for k, v in
                                                              sc.split_files.items()},
@@ -184,25 +186,31 @@ MODELS = (("euler", "posenet_euler_small"), ("quaternion", "posenet_quaternion_s
 
 
 def prepare_scene(scene: str, trainval_dir, *, data, every: int = 1, workers: int = 2,
-                  euler_seqs=("ZYX",)) -> dict:
-    """Render ``scene`` (unless rendered with the same ``every``) and build the LMDBs of both
-    small nets from the split files (``--labels posenet-trainval``; the Euler net's in each of
-    ``euler_seqs``); returns proxy.json."""
+                  euler_seqs=("ZYX",), builds=None, size: tuple[int, int] = SIZE,
+                  render_scale: float = RENDER_SCALE) -> dict:
+    """Render ``scene`` (unless rendered with the same ``every`` and ``size``) and build the
+    LMDBs from the split files (``--labels posenet-trainval``): ``builds`` [(model, Euler
+    sequence)], default both small nets (the Euler net's in each of ``euler_seqs``); an LMDB
+    whose manifest exists is kept. Returns proxy.json."""
     from ..data.lmdb_writer import BuildOptions, build_scene
     from . import experiment
 
     folder = Path(data) / "7scenes" / scene
     info_path = folder / "proxy.json"
     info = json.loads(info_path.read_text()) if info_path.is_file() else None
-    if info is None or info.get("every") != every:
-        info = render_proxy_scene(scene, trainval_dir, folder, every=every, workers=workers)
+    if info is None or info.get("every") != every or info.get("size", list(SIZE)) != list(size):
+        info = render_proxy_scene(scene, trainval_dir, folder, every=every, workers=workers,
+                                  size=size, render_scale=render_scale)
         for old in (Path(data) / "lmdb").glob(f"{scene}_*"):      # LMDBs of an earlier render
             shutil.rmtree(old, ignore_errors=True)
-    builds = [(MODELS[0][1], seq) for seq in euler_seqs] + [(MODELS[1][1], "ZYX")]
+    if builds is None:
+        builds = [(MODELS[0][1], seq) for seq in euler_seqs] + [(MODELS[1][1], "ZYX")]
     for model, seq in builds:
         spec = experiment.model_spec(model)
         db = experiment.lmdb_dir(data, scene, spec, seq)
         if not (db / "manifest.json").is_file():
+            log.info(f"proxy {scene}: building {db} ({spec.layout} labels, {seq}, "
+                     f"{spec.resize})")
             sc = trainval.load_trainval_scene(scene, trainval_dir, data=data, every=every)
             build_scene(sc, db, BuildOptions(layout=spec.layout, resize=spec.resize,
                                              workers=workers, progress=False, euler_seq=seq),

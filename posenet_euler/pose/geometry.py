@@ -144,6 +144,32 @@ def matrix_to_quat(R, tol=_DATASET_ROTATION_TOL):
     return normalize_quat(q)
 
 
+def rot6d_to_matrix(v):
+    """Convention: 6-D rotation (..., 6) = first two columns (a1, a2) -> (..., 3, 3) by Gram-Schmidt.
+
+    Zhou et al. 2019: b1 = a1/|a1|, b2 = a2 - (b1.a2) b1 normalised, b3 = b1 x b2, R = [b1 b2 b3]
+    (columns); the same map as the ``Rotation6D`` layer. Raises ValueError for a degenerate pair
+    (|a1| or the part of a2 orthogonal to a1 below 1e-12).
+    """
+    v = _as_float(v, (6,), "rot6d_to_matrix")
+    a1, a2 = v[..., 0:3], v[..., 3:6]
+    n1 = np.linalg.norm(a1, axis=-1, keepdims=True)
+    if np.any(n1 < 1e-12):
+        raise ValueError("rot6d_to_matrix: first column of zero length")
+    b1 = a1 / n1
+    u2 = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
+    n2 = np.linalg.norm(u2, axis=-1, keepdims=True)
+    if np.any(n2 < 1e-12):
+        raise ValueError("rot6d_to_matrix: second column parallel to the first")
+    b2 = u2 / n2
+    return np.stack([b1, b2, np.cross(b1, b2)], axis=-1)
+
+
+def rot6d_to_quat(v):
+    """Convention: 6-D rotation (..., 6) (first two columns) -> unit quaternion (w, x, y, z), w >= 0."""
+    return matrix_to_quat(rot6d_to_matrix(v), tol=1e-6)
+
+
 def _parse_seq(seq: str) -> tuple[list[int], bool]:
     if not isinstance(seq, str) or len(seq) != 3 or not (
         set(seq) <= set("XYZ") or set(seq) <= set("xyz")

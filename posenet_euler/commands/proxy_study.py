@@ -1,0 +1,92 @@
+"""``posenet-euler proxy-study DIR``: the Table 1 proxy as a study (seeds, two solvers, newer losses).
+
+Cells = scene x method x solver x seed (posenet_euler.paper.proxy_study): the synthetic room
+rendered along each scene's real trajectories from PoseNet's split files in DIR, each cell a
+training of a small net (or, with --model paper, of the paper's GoogLeNet nets) evaluated on the
+scene's test frames. The ledger (--out, one record per cell) is resumed: complete cells are
+skipped, renders and LMDBs already built are kept. Prints a banner with the number of cells and
+the expected time, and progress per stage with the time left; writes the table and the figure
+beside the ledger.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    return tuple(int(t) for t in text.split(",") if t != "")
+
+
+def add_common(p, *, out: str) -> None:
+    """The options proxy-study and table1-proxy share."""
+    p.add_argument("trainval", metavar="DIR",
+                   help="folder of PoseNet's <scene>_train.txt / <scene>_val.txt")
+    p.add_argument("--every", type=int, default=2, help="keep every n-th frame of each split file")
+    p.add_argument("--iterations", type=int, default=1500, help="training iterations a cell")
+    p.add_argument("--data", default="data/proxy", help="where the renders and LMDBs go")
+    p.add_argument("--runs", default="runs/proxy_study", help="where the cells' run folders go")
+    p.add_argument("--out", default=out, help="the ledger (results file) to write and resume")
+    p.add_argument("--workers", type=int, default=2, help="render and LMDB processes")
+    p.add_argument("--threads", type=int, default=1, help="torch threads per training")
+    p.add_argument("--make", default=None, help=argparse.SUPPRESS)
+
+
+def register(sub):
+    from ..paper.proxy_study import METHODS, SCENES, SOLVERS
+    p = sub.add_parser("proxy-study", help="the Table 1 proxy over seeds, AdaGrad and newer "
+                                           "losses (resumable ledger)", description=__doc__)
+    add_common(p, out="experiments/proxy_study/results.json")
+    p.add_argument("--scenes", default=",".join(SCENES), help="comma-separated scenes")
+    p.add_argument("--methods", default=",".join(METHODS),
+                   help=f"comma-separated methods (default all: {', '.join(METHODS)})")
+    p.add_argument("--solvers", default=None,
+                   help=f"comma-separated solvers ({', '.join(SOLVERS)}; default: both for the "
+                        f"small nets, adagrad for --model paper)")
+    p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds")
+    p.add_argument("--model", default="small", choices=("small", "paper"),
+                   help="small: the CPU nets of caffe_models/*_small; paper: the GoogLeNet nets "
+                        "caffe_models/posenet_euler and posenet_quaternion (AdaGrad as shipped)")
+    p.add_argument("--adagrad-lr", type=float, default=None,
+                   help="base_lr of the adagrad cells (default: the paper solver's, 1e-3)")
+    p.add_argument("--adagrad-wd", type=float, default=None,
+                   help="weight_decay of the adagrad cells (default: the paper solver's, 0.5)")
+    p.set_defaults(func=run, _parser=p)
+    return p
+
+
+def make_info(args, target: str) -> dict | None:
+    return {"target": args.make, "vars": {"TRAINVAL": args.trainval}} if args.make else None
+
+
+def run(args) -> int:
+    from ..paper import proxy_study, proxy_study_report as report
+
+    solvers = (args.solvers.split(",") if args.solvers else
+               (["adagrad"] if args.model == "paper" else list(proxy_study.SOLVERS)))
+    seeds = _ints(args.seeds)
+    doc = proxy_study.study(
+        args.trainval, scenes=tuple(args.scenes.split(",")), methods=tuple(args.methods.split(",")),
+        solvers=tuple(solvers), seeds=seeds, study_seeds=max(3, len(seeds)),
+        iterations=args.iterations, every=args.every, family=args.model, data=args.data,
+        runs=args.runs, out=args.out, adagrad_lr=args.adagrad_lr, adagrad_wd=args.adagrad_wd,
+        workers=args.workers, threads=args.threads, command=["posenet-euler", *sys.argv[1:]],
+        make=make_info(args, "proxy-study"))
+    return finish(args.out, report.study_md)
+
+
+def finish(out, render) -> int:
+    """Render the ledger's table (printed and written beside it) and the figure."""
+    from ..files import atomic_write
+    from ..paper import proxy_study_report as report
+    from ..results import read_results
+
+    full = read_results(out)
+    text = render(full)
+    folder = Path(out).parent
+    atomic_write(folder / "table.md", text)
+    png = report.plot(full, folder / "proxy_study.png")
+    print(text)
+    print(f"wrote {out}, {folder / 'table.md'}" + (f" and {png}" if png else ""))
+    return 0

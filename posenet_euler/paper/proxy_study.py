@@ -1,0 +1,277 @@
+"""The proxy as a study: every cell of the Table 1 proxy over seeds, two solvers and newer losses.
+
+A *cell* is (scene, method, solver, seed); its record in the ledger (``results.json``, one record
+per cell: median and mean position and orientation errors, iterations, solver, seed, wall time,
+commit) says it is complete, so a re-run skips it (:func:`run_study`). The renders are fixed per
+scene (:func:`posenet_euler.paper.proxy.prepare_scene`); the seed is the solver's
+``random_seed``, which sets the initialisation, the crops and the data order (the TRAIN Data
+layer's ``rand_skip``: Caffe's seed-dependent start offset into the LMDB, :mod:`.proxy_train`).
+
+Methods (:data:`METHODS`): the paper's two losses (Euler ZYX, w1 = w2 = 1; PoseNet's quaternion
+loss, β 500), the Euler net with YZX labels on the scene most exposed to gimbal lock (Office), and
+the losses after the paper: learned loss weighting (Kendall & Cipolla 2017) on both and the 6-D
+rotation representation (Zhou et al. 2019). Solvers (:data:`SOLVERS`): the small nets' own Adam
+and the paper's family, AdaGrad as caffe_models/posenet_euler/solver.prototxt ships it.
+``family="paper"`` runs the same cells with the paper's GoogLeNet nets (their own AdaGrad).
+
+Order (:func:`plan`): the most important answers first. Stage 1 is Office with ZYX, YZX and the
+quaternion, stage 2 Euler and quaternion on the other scenes, stage 3 the same under AdaGrad,
+stages 4-5 the newer losses under each solver; inside a stage seed 0 of every cell comes first,
+so a stopped study has a 1-seed table before it has three seeds of anything.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from .. import log
+from ..errors import ConfigError, UsageError
+
+SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
+LOCK_SCENE = "office"           # the one scene with ZYX gimbal-lock exposure (15.5 % of test)
+BETA = 500.0
+
+
+@dataclass(frozen=True)
+class Method:
+    key: str
+    label: str
+    small: str | None                  # model folder of caffe_models/ (small nets)
+    paper: str | None                  # the paper's GoogLeNet net, None where there is none
+    euler_seq: str = "ZYX"
+    beta: float | None = None          # set_loss_weights(orientation=beta) when not None
+    scenes: tuple[str, ...] | None = None   # None: every scene
+    newer: bool = False                # a loss after the paper (stages 4-5)
+
+
+METHODS = {m.key: m for m in (
+    Method("euler", "Euler ZYX", "posenet_euler_small", "posenet_euler"),
+    Method("euler_yzx", "Euler YZX", "posenet_euler_small", "posenet_euler", euler_seq="YZX",
+           scenes=(LOCK_SCENE,)),
+    Method("quaternion", "quaternion β 500", "posenet_quaternion_small", "posenet_quaternion",
+           beta=BETA),
+    Method("quaternion_learned", "quaternion, learned weighting",
+           "posenet_quaternion_learned_small", None, newer=True),
+    Method("euler_learned", "Euler ZYX, learned weighting", "posenet_euler_learned_small", None,
+           newer=True),
+    Method("rot6d", "6-D (Gram–Schmidt)", "posenet_6d_small", None, newer=True),
+)}
+SOLVERS = ("adam", "adagrad")
+PAPER_METHODS = ("euler", "euler_yzx", "quaternion")
+
+
+@dataclass(frozen=True)
+class Cell:
+    scene: str
+    method: str
+    solver: str
+    seed: int
+
+    @property
+    def key(self) -> str:
+        return f"{self.scene}/{self.method}/{self.solver}/s{self.seed}"
+
+
+def model_of(method: str, family: str) -> str | None:
+    m = METHODS[method]
+    return m.small if family == "small" else m.paper
+
+
+def plan(scenes=SCENES, methods=tuple(METHODS), solvers=SOLVERS, seeds=(0, 1, 2),
+         family: str = "small") -> list[tuple[str, list[Cell]]]:
+    """[(stage name, its cells)] in the order they run (see the module text); a method with no
+    model in ``family`` (the newer losses for the paper's nets) has no cells."""
+    for m in methods:
+        if m not in METHODS:
+            raise UsageError(f"unknown method '{m}' (methods: {', '.join(METHODS)})")
+    for s in solvers:
+        if s not in SOLVERS:
+            raise UsageError(f"unknown solver '{s}' (solvers: {', '.join(SOLVERS)})")
+    bad = [s for s in scenes if s not in SCENES]
+    if bad:
+        raise UsageError(f"unknown scene(s) {', '.join(bad)} (scenes: {', '.join(SCENES)})")
+    if family == "paper":
+        methods = [m for m in methods if METHODS[m].paper]
+
+    def cells(scn, meths, solver):
+        return [Cell(s, m, solver, seed) for seed in seeds for s in scn for m in meths
+                if METHODS[m].scenes is None or s in METHODS[m].scenes]
+
+    old = [m for m in methods if not METHODS[m].newer]
+    new = [m for m in methods if METHODS[m].newer]
+    first = [s for s in scenes if s == LOCK_SCENE]
+    rest = [s for s in scenes if s != LOCK_SCENE]
+    stages = []
+    for solver in solvers:
+        if solver == solvers[0]:
+            stages.append((f"{LOCK_SCENE}, {solver}", cells(first, old, solver)))
+            stages.append((f"other scenes, {solver}", cells(rest, old, solver)))
+        else:
+            stages.append((f"all scenes, {solver}", cells(first + rest, old, solver)))
+    for solver in solvers:
+        stages.append((f"newer losses, {solver}", cells(first + rest, new, solver)))
+    return [(name, c) for name, c in stages if c]
+
+
+# Settings that define a cell's figures: a ledger made with others is another study.
+DEFINING = ("family", "every", "iterations", "beta", "render_size")
+
+
+def load_ledger(path) -> dict:
+    """The ledger's records by cell key ({} when there is no file)."""
+    from ..results import read_results
+    path = Path(path)
+    if not path.is_file():
+        return {}
+    doc = read_results(path)
+    return {r["key"]: r for r in doc.get("records", [])}
+
+
+def check_settings(path, settings: dict) -> None:
+    """A ledger made with other defining settings is refused (its cells are not this study's)."""
+    from ..results import read_results
+    path = Path(path)
+    if not path.is_file():
+        return
+    theirs = read_results(path)["meta"]["settings"]
+    diff = [f"{k} {theirs.get(k)!r} there, {settings.get(k)!r} here" for k in DEFINING
+            if theirs.get(k) != settings.get(k)]
+    if diff:
+        raise ConfigError(f"{path}: made with other settings ({'; '.join(diff)}); give another "
+                          f"--out, or the same settings to resume it")
+
+
+def expected_seconds(cell_s: dict, default_s: float, cells: list[Cell]) -> float:
+    """Time left for ``cells``: each at the mean wall time of the completed cells of its method
+    (``cell_s``: method -> [seconds]), else ``default_s``."""
+    total = 0.0
+    for c in cells:
+        done = cell_s.get(c.method) or [s for v in cell_s.values() for s in v]
+        total += sum(done) / len(done) if done else default_s
+    return total
+
+
+def _fmt(s: float) -> str:
+    s = int(round(s))
+    return f"{s // 3600} h {s % 3600 // 60:02d} min" if s >= 3600 else f"{s // 60} min {s % 60:02d} s"
+
+
+def run_study(stages, *, ledger, settings: dict, provenance, trainer, prepare=None,
+              default_cell_s: float = 180.0, stop_after: int | None = None) -> dict:
+    """Run every cell of ``stages`` without a record in ``ledger``, writing the ledger after each
+    (atomically, so a stop loses at most the running cell); returns the final document.
+
+    ``trainer(cell) -> dict`` trains and evaluates one cell (:func:`.proxy_train.train_cell`, or
+    a fake in tests); ``prepare(scene)`` renders the scene and builds its LMDBs before its first
+    cell (None: nothing to prepare). ``stop_after``: at most that many cells this call (tests)."""
+    from ..results import write_results
+
+    check_settings(ledger, settings)
+    records = load_ledger(ledger)
+    all_cells = [c for _, cs in stages for c in cs]
+    todo = [c for c in all_cells if c.key not in records]
+    cell_s: dict[str, list[float]] = {}
+    for r in records.values():
+        cell_s.setdefault(r["method"], []).append(r["wall_s"])
+    log.info(f"proxy-study: {len(all_cells)} cells in {len(stages)} stages, "
+             f"{len(all_cells) - len(todo)} complete in {ledger}, {len(todo)} to run; expected "
+             f"{_fmt(expected_seconds(cell_s, default_cell_s, todo))} "
+             f"({settings.get('iterations')} iterations a cell, one at a time)")
+    prepared: set[str] = set()
+    ran = 0
+    t0 = time.monotonic()
+    for i, (name, cells) in enumerate(stages, 1):
+        left = [c for c in cells if c.key not in records]
+        log.info(f"proxy-study: stage {i}/{len(stages)} ({name}): {len(cells)} cells, "
+                 f"{len(cells) - len(left)} complete" + (", skipped" if not left else ""))
+        for j, cell in enumerate(left, 1):
+            if stop_after is not None and ran >= stop_after:
+                return _document(records, settings)
+            if prepare and cell.scene not in prepared:
+                prepare(cell.scene)
+                prepared.add(cell.scene)
+            start = time.monotonic()
+            figures = trainer(cell)
+            wall = round(time.monotonic() - start, 1)
+            rec = {"key": cell.key, **asdict(cell), **figures, "wall_s": wall}
+            records[cell.key] = rec
+            cell_s.setdefault(cell.method, []).append(wall)
+            ran += 1
+            write_results(ledger, _document(records, settings), provenance)
+            stage_left = expected_seconds(cell_s, default_cell_s, left[j:])
+            all_left = expected_seconds(cell_s, default_cell_s,
+                                        [c for c in all_cells if c.key not in records])
+            log.info(f"proxy-study: stage {i}/{len(stages)} ({name}) cell {j}/{len(left)} "
+                     f"{cell.key}: {figures['median_position_m']:.3f} m, "
+                     f"{figures['median_orientation_deg']:.2f}° in {wall:.0f} s; stage left "
+                     f"~{_fmt(stage_left)}, study left ~{_fmt(all_left)} "
+                     f"({_fmt(time.monotonic() - t0)} so far)")
+    return _document(records, settings)
+
+
+def _document(records: dict, settings: dict) -> dict:
+    order = sorted(records.values(), key=lambda r: (r["scene"], r["method"], r["solver"],
+                                                    r["seed"]))
+    return {"records": order}
+
+
+def write_json(path, doc) -> None:
+    from ..files import atomic_write
+    atomic_write(path, json.dumps(doc, indent=1) + "\n")
+
+
+PAPER_RENDER = ((341, 256), 1.0)   # 4:3 at the paper LMDBs' 256 rows; the build resizes to 455x256
+
+
+def study(trainval, *, scenes=SCENES, methods=tuple(METHODS), solvers=SOLVERS, seeds=(0, 1, 2),
+          study_seeds: int = 3, iterations: int | None = 1500, every: int = 2,
+          family: str = "small", data="data/proxy", runs="runs/proxy_study",
+          out="experiments/proxy_study/results.json", adagrad_lr=None, adagrad_wd=None,
+          workers: int = 2, threads: int = 1, command=(), make=None, trainer=None,
+          default_cell_s: float | None = None) -> dict:
+    """``posenet-euler proxy-study``: the cells of ``scenes`` x ``methods`` x ``solvers`` x
+    ``seeds`` (:func:`plan`) into the ledger ``out`` (resuming it), each in its own process;
+    then the table (``out``'s folder, ``table.md``) and the figure (``proxy_study.png``).
+    ``study_seeds``: the seeds a complete cell has (the tables report fewer as missing)."""
+    from ..results import Provenance
+    from .proxy import SIZE, RENDER_SCALE, prepare_scene
+    from .proxy_train import train_in_process
+
+    if family not in ("small", "paper"):
+        raise UsageError(f"--model must be 'small' or 'paper', got '{family}'")
+    if family == "paper" and "adam" in solvers:
+        raise UsageError("the paper's nets ship AdaGrad only: give --solvers adagrad")
+    size, scale = (SIZE, RENDER_SCALE) if family == "small" else PAPER_RENDER
+    data = Path(data) if family == "small" else Path(str(data) + "_paper")
+    stages = plan(scenes, methods, solvers, seeds, family)
+    settings = {"family": family, "every": every, "iterations": iterations, "beta": BETA,
+                "render_size": list(size), "study_seeds": study_seeds,
+                "solvers_all": list(SOLVERS) if family == "small" else ["adagrad"],
+                "adagrad": {"lr": adagrad_lr, "weight_decay": adagrad_wd,
+                            "as": "caffe_models/posenet_euler/solver.prototxt"},
+                "selection": {"scenes": list(scenes), "methods": list(methods),
+                              "solvers": list(solvers), "seeds": list(seeds)},
+                "data": str(data), "runs": str(runs), "trainval": str(trainval),
+                "threads_per_training": threads}
+    cfg = {"data": str(data), "runs": str(runs), "iterations": iterations, "family": family,
+           "adagrad_lr": adagrad_lr, "adagrad_wd": adagrad_wd, "threads": threads}
+
+    def prepare(scene):
+        builds = sorted({(model_of(c.method, family), METHODS[c.method].euler_seq)
+                         for _, cs in stages for c in cs if c.scene == scene})
+        prepare_scene(scene, trainval, data=data, every=every, workers=workers, builds=builds,
+                      size=size, render_scale=scale)
+
+    if default_cell_s is None:
+        # Until a cell of this ledger has finished: the small nets at 6 iterations/s (README's
+        # proxy run measured 8.6 per process at load 2.35) plus ~30 s of set-up and evaluation;
+        # the paper's GoogLeNet at the Makefile's CPU figure, 6.1 s an iteration.
+        default_cell_s = (iterations or 2400) / 6.0 + 30 if family == "small" else \
+            (iterations or 30000) * 6.1 + 60
+    prov = Provenance(list(command), settings, make)
+    doc = run_study(stages, ledger=out, settings=settings, provenance=prov,
+                    trainer=trainer or (lambda cell: train_in_process(cell, cfg)),
+                    prepare=prepare, default_cell_s=default_cell_s)
+    return doc

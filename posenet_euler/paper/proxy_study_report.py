@@ -1,0 +1,195 @@
+"""The proxy study's tables and figure, from its ledger (experiments/proxy_study/results.json).
+
+Per cell (scene x method x solver): the mean over seeds of the test median position and
+orientation errors with the 95 % Student-t interval (:func:`.proxy_stats.t_interval`). A cell
+whose seeds are not all there is reported as such (``2 of 3 seeds: 1 missing``), never averaged.
+Per scene and solver, Euler − quaternion (and YZX − quaternion, and each newer loss − quaternion):
+the paired t-test over seeds (:func:`.proxy_stats.paired_t`; seed k of both methods shares its
+initialisation and data order), *resolved* when p < 0.05. :func:`study_md` is the README block
+(``tools/docs.py``), :func:`table1_md` the 1-seed Adam subset ``make table1-proxy`` shows.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from .proxy_stats import paired_t, t_interval
+from .proxy_study import METHODS, SCENES, plan
+
+FIGS = ("median_position_m", "median_orientation_deg")
+PAPER_NAMES = {"chess": "Chess", "fire": "Fire", "heads": "Heads", "office": "Office",
+               "pumpkin": "Pumpkin", "redkitchen": "RedKitchen", "stairs": "Stairs"}
+
+
+def expected_cells(settings: dict):
+    """Every cell of the full study these settings define (all scenes, methods, solvers and
+    ``study_seeds`` seeds of the family)."""
+    seeds = tuple(range(int(settings.get("study_seeds", 3))))
+    return [c for _, cs in plan(SCENES, tuple(METHODS), tuple(settings.get("solvers_all",
+                                                                           ("adam", "adagrad"))),
+                                seeds, settings.get("family", "small")) for c in cs]
+
+
+def groups(doc: dict) -> dict:
+    """{(scene, method, solver): {"seeds": expected, "records": {seed: record}}} over the
+    expected cells (a group with no record is there too, empty)."""
+    recs = {r["key"]: r for r in doc.get("records", [])}
+    out: dict = {}
+    for c in expected_cells(doc["meta"]["settings"]):
+        g = out.setdefault((c.scene, c.method, c.solver), {"seeds": [], "records": {}})
+        g["seeds"].append(c.seed)
+        if c.key in recs:
+            g["records"][c.seed] = recs[c.key]
+    return out
+
+
+def cell_stats(g: dict) -> dict | None:
+    """{figure: t_interval} when every expected seed is there, else None (not averaged)."""
+    if sorted(g["records"]) != sorted(g["seeds"]):
+        return None
+    return {f: t_interval([g["records"][s][f] for s in sorted(g["seeds"])]) for f in FIGS}
+
+
+def missing_text(g: dict) -> str:
+    have, want = len(g["records"]), len(g["seeds"])
+    if not have:
+        return "not yet run"
+    gone = [str(s) for s in g["seeds"] if s not in g["records"]]
+    return f"{have} of {want} seeds (seed{'s' if len(gone) > 1 else ''} {', '.join(gone)} missing)"
+
+
+def difference(ga: dict, gb: dict) -> dict | None:
+    """Paired t-tests of a − b over the seeds both have complete, per figure; None unless both
+    groups are complete."""
+    if cell_stats(ga) is None or cell_stats(gb) is None:
+        return None
+    seeds = sorted(ga["seeds"])
+    return {f: paired_t([ga["records"][s][f] for s in seeds], [gb["records"][s][f] for s in seeds])
+            for f in FIGS}
+
+
+def _iv(st: dict, unit: str, nd: int) -> str:
+    if st["n"] < 2:
+        return f"{st['mean']:.{nd}f}{unit}"
+    return f"{st['mean']:.{nd}f}{unit} [{st['lo']:.{nd}f}, {st['hi']:.{nd}f}]"
+
+
+def _diff(t: dict, unit: str, nd: int) -> str:
+    mark = "**resolved**" if t["resolved"] else "not resolved"
+    return (f"{t['mean_diff']:+.{nd}f}{unit} [{t['lo']:+.{nd}f}, {t['hi']:+.{nd}f}], "
+            f"p = {t['p']:.3f}, {mark}")
+
+
+def _solvers(doc) -> list[str]:
+    return list(doc["meta"]["settings"].get("solvers_all", ("adam", "adagrad")))
+
+
+def study_md(doc: dict) -> str:
+    """The README block: per solver, every cell's mean median errors over seeds with 95 %
+    t-intervals (or what is missing), then every method − quaternion difference, paired."""
+    st = doc["meta"]["settings"]
+    gs = groups(doc)
+    lines = [f"Settings: {st.get('iterations')} iterations a cell, 1 frame in {st.get('every')} "
+             f"of PoseNet's split files, {st.get('study_seeds', 3)} seeds a cell, "
+             f"family `{st.get('family')}`; {len(doc.get('records', []))} of "
+             f"{len(expected_cells(st))} cells complete. Mean over seeds of the test medians "
+             f"[95 % Student-t interval]; a cell with a seed missing is shown as missing, not "
+             f"averaged.", ""]
+    for solver in _solvers(doc):
+        lines += [f"Solver `{solver}`:", "", "| scene | method | median position | "
+                  "median orientation | seeds |", "|---|---|---|---|---|"]
+        for (scene, method, sv), g in gs.items():
+            if sv != solver:
+                continue
+            s = cell_stats(g)
+            name = f"| {PAPER_NAMES[scene]} | {METHODS[method].label} |"
+            if s is None:
+                lines.append(f"{name} — | — | {missing_text(g)} |")
+            else:
+                lines.append(f"{name} {_iv(s[FIGS[0]], ' m', 3)} | {_iv(s[FIGS[1]], '°', 2)} | "
+                             f"{s[FIGS[0]]['n']} |")
+        lines.append("")
+    lines += ["Differences to the quaternion net of the same scene and solver, paired over seeds "
+              "(paired t-test, two-sided; resolved: p < 0.05, i.e. the 95 % interval of the "
+              "paired differences excludes 0):", "",
+              "| scene | solver | difference | Δ median position | Δ median orientation |",
+              "|---|---|---|---|---|"]
+    for (scene, method, solver), g in gs.items():
+        if method == "quaternion":
+            continue
+        q = gs.get((scene, "quaternion", solver))
+        if q is None:
+            continue
+        d = difference(g, q)
+        name = f"| {PAPER_NAMES[scene]} | {solver} | {METHODS[method].label} − quaternion |"
+        if d is None:
+            why = missing_text(g) if cell_stats(g) is None else "quaternion: " + missing_text(q)
+            lines.append(f"{name} — | {why} |")
+        else:
+            lines.append(f"{name} {_diff(d[FIGS[0]], ' m', 3)} | {_diff(d[FIGS[1]], '°', 2)} |")
+    return "\n".join(lines) + "\n"
+
+
+def table1_md(doc: dict) -> str:
+    """``make table1-proxy``'s table: seed 0, Adam, the paper's two losses and Office's YZX
+    labels, from the same ledger (a cell not yet run says so)."""
+    recs = {r["key"]: r for r in doc.get("records", [])}
+    lines = ["| scene | proxy quaternion (seed 0) | proxy Euler ZYX (seed 0) | "
+             "Euler better ori. / worse pos. |", "|---|---|---|---|"]
+
+    def fmt(r):
+        return f"{r['median_position_m']:.2f} m, {r['median_orientation_deg']:.1f}°" if r else \
+            "not yet run"
+
+    for scene in SCENES:
+        q, e = recs.get(f"{scene}/quaternion/adam/s0"), recs.get(f"{scene}/euler/adam/s0")
+        pat = "—"
+        if q and e:
+            pat = (f"{'yes' if e['median_orientation_deg'] < q['median_orientation_deg'] else 'no'}"
+                   f" / {'yes' if e['median_position_m'] > q['median_position_m'] else 'no'}")
+        lines.append(f"| {PAPER_NAMES[scene]} | {fmt(q)} | {fmt(e)} | {pat} |")
+    y = recs.get("office/euler_yzx/adam/s0")
+    lines += ["", f"Office with YZX labels (seed 0): {fmt(y)}."]
+    return "\n".join(lines) + "\n"
+
+
+def plot(doc: dict, out) -> Path | None:
+    """Per scene, each method − quaternion difference of the median orientation and position
+    (mean over seeds with its paired 95 % interval; complete cells only), one panel per figure
+    and solver; None when no difference is complete."""
+    from ..plots import new_figure, save_figure
+
+    gs = groups(doc)
+    solvers = _solvers(doc)
+    fig, axes = new_figure(2, len(solvers), size=(5.5 * len(solvers), 6.5))
+    drawn = 0
+    methods = [m for m in METHODS if m != "quaternion"]
+    for j, solver in enumerate(solvers):
+        for i, f in enumerate(FIGS):
+            ax = axes[i][j]
+            for k, m in enumerate(methods):
+                xs, ys, lo, hi = [], [], [], []
+                for n, scene in enumerate(SCENES):
+                    a, q = gs.get((scene, m, solver)), gs.get((scene, "quaternion", solver))
+                    d = difference(a, q) if a and q else None
+                    if d:
+                        t = d[f]
+                        xs.append(n + 0.12 * (k - len(methods) / 2))
+                        ys.append(t["mean_diff"])
+                        lo.append(t["mean_diff"] - t["lo"])
+                        hi.append(t["hi"] - t["mean_diff"])
+                if xs:
+                    ax.errorbar(xs, ys, yerr=[lo, hi], fmt="o", ms=4, capsize=2,
+                                label=METHODS[m].label)
+                    drawn += 1
+            ax.axhline(0, color="k", lw=0.6)
+            ax.set_xticks(range(len(SCENES)))
+            ax.set_xticklabels([PAPER_NAMES[s] for s in SCENES], fontsize=8)
+            unit = "m" if f.endswith("_m") else "°"
+            ax.set_ylabel(f"Δ median {'position' if unit == 'm' else 'orientation'} ({unit}) "
+                          f"vs quaternion")
+            ax.set_title(f"{solver}: mean over seeds, paired 95 % interval", fontsize=9)
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=7)
+    if not drawn:
+        return None
+    return save_figure(fig, out)

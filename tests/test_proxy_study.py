@@ -1,0 +1,155 @@
+"""The proxy study's bookkeeping: the order of its cells, the ledger and resume (with a fake
+trainer), refusing a ledger of other settings, a missing seed reported and not averaged, the
+paired differences, the solver and data-order edits of a cell, and the command on a tiny split."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from posenet_euler.errors import ConfigError, UsageError
+from posenet_euler.paper import proxy_study as st
+from posenet_euler.paper import proxy_study_report as rep
+from posenet_euler.results import Provenance, read_results
+
+SETTINGS = {"family": "small", "every": 2, "iterations": 10, "beta": 500.0,
+            "render_size": [85, 64], "study_seeds": 3, "solvers_all": ["adam", "adagrad"]}
+
+
+class Fake:
+    """A trainer whose errors are a function of the cell: Euler 0.2 m worse, 1° better."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, cell):
+        self.calls.append(cell.key)
+        e = cell.method.startswith("euler")
+        return {"median_position_m": 0.5 + 0.2 * e + 0.01 * cell.seed,
+                "median_orientation_deg": 7.0 - 1.0 * e + 0.1 * cell.seed * (1 + e),
+                "mean_position_m": 0.6, "mean_orientation_deg": 8.0, "iterations": 10,
+                "solver_type": "Adam"}
+
+
+def test_plan_puts_office_first_and_seed_0_of_every_cell_first():
+    stages = st.plan()
+    names = [n for n, _ in stages]
+    assert names == ["office, adam", "other scenes, adam", "all scenes, adagrad",
+                     "newer losses, adam", "newer losses, adagrad"]
+    office = [c.key for c in stages[0][1]]
+    assert office[:3] == ["office/euler/adam/s0", "office/euler_yzx/adam/s0",
+                          "office/quaternion/adam/s0"] and len(office) == 9
+    other = stages[1][1]
+    assert {c.scene for c in other} == set(st.SCENES) - {"office"}
+    assert [c.seed for c in other[:12]] == [0] * 12 and "euler_yzx" not in {c.method for c in other}
+    cells = [c for _, cs in stages for c in cs]
+    assert len(cells) == len({c.key for c in cells}) == 2 * (7 * 2 + 1 + 7 * 3) * 3
+    paper = [c for _, cs in st.plan(solvers=("adagrad",), family="paper") for c in cs]
+    assert {c.method for c in paper} == {"euler", "euler_yzx", "quaternion"}
+    with pytest.raises(UsageError, match="unknown method 'eulr'"):
+        st.plan(methods=("eulr",))
+
+
+def test_run_study_writes_the_ledger_and_resume_skips_complete_cells(tmp_path):
+    ledger = tmp_path / "results.json"
+    stages = st.plan(scenes=("office", "heads"), methods=("euler", "quaternion"),
+                     solvers=("adam",), seeds=(0, 1))
+    prov = Provenance(["posenet-euler", "proxy-study", "DIR"], SETTINGS)
+    fake = Fake()
+    st.run_study(stages, ledger=ledger, settings=SETTINGS, provenance=prov, trainer=fake,
+                 stop_after=3)
+    assert fake.calls == ["office/euler/adam/s0", "office/quaternion/adam/s0",
+                          "office/euler/adam/s1"]
+    doc = read_results(ledger)                    # the meta block is there
+    assert doc["meta"]["settings"] == SETTINGS and len(doc["records"]) == 3
+    rec = doc["records"][0]
+    assert {"scene", "method", "solver", "seed", "median_position_m", "mean_orientation_deg",
+            "iterations", "wall_s"} <= set(rec)
+    fake2 = Fake()
+    prepared = []
+    st.run_study(stages, ledger=ledger, settings=SETTINGS, provenance=prov, trainer=fake2,
+                 prepare=prepared.append)
+    assert fake2.calls == ["office/quaternion/adam/s1", "heads/euler/adam/s0",
+                           "heads/quaternion/adam/s0", "heads/euler/adam/s1",
+                           "heads/quaternion/adam/s1"]
+    assert prepared == ["office", "heads"]
+    fake3 = Fake()
+    st.run_study(stages, ledger=ledger, settings=SETTINGS, provenance=prov, trainer=fake3)
+    assert fake3.calls == [] and len(read_results(ledger)["records"]) == 8
+
+
+def test_a_ledger_of_other_settings_is_refused(tmp_path):
+    ledger = tmp_path / "results.json"
+    stages = st.plan(scenes=("heads",), methods=("euler",), solvers=("adam",), seeds=(0,))
+    st.run_study(stages, ledger=ledger, settings=SETTINGS, provenance=Provenance([], SETTINGS),
+                 trainer=Fake())
+    other = {**SETTINGS, "iterations": 20}
+    with pytest.raises(ConfigError, match="iterations 10 there, 20 here"):
+        st.run_study(stages, ledger=ledger, settings=other, provenance=Provenance([], other),
+                     trainer=Fake())
+
+
+def _doc(tmp_path, seeds_of):
+    """A ledger with Office's euler and quaternion Adam cells at the given seeds."""
+    ledger = tmp_path / "results.json"
+    fake = Fake()
+    for method, seeds in seeds_of.items():
+        stages = st.plan(scenes=("office",), methods=(method,), solvers=("adam",), seeds=seeds)
+        st.run_study(stages, ledger=ledger, settings=SETTINGS,
+                     provenance=Provenance([], SETTINGS), trainer=fake)
+    return read_results(ledger)
+
+
+def test_a_missing_seed_is_reported_not_averaged(tmp_path):
+    doc = _doc(tmp_path, {"euler": (0, 1), "quaternion": (0, 1, 2)})
+    g = rep.groups(doc)
+    assert rep.cell_stats(g[("office", "euler", "adam")]) is None
+    assert rep.missing_text(g[("office", "euler", "adam")]) == "2 of 3 seeds (seed 2 missing)"
+    assert rep.difference(g[("office", "euler", "adam")], g[("office", "quaternion", "adam")]) \
+        is None
+    md = rep.study_md(doc)
+    assert "| Office | Euler ZYX | — | — | 2 of 3 seeds (seed 2 missing) |" in md
+    assert "0.710" not in md                        # the mean of the two seeds is never shown
+    q = rep.cell_stats(g[("office", "quaternion", "adam")])
+    assert q["median_position_m"]["mean"] == pytest.approx(0.51)
+    assert "| Office | quaternion β 500 | 0.510 m [" in md
+    assert "| Chess | Euler ZYX | — | — | not yet run |" in md
+    assert "| Office | adam | Euler ZYX − quaternion | — | 2 of 3 seeds (seed 2 missing) |" in md
+
+
+def test_complete_cells_get_paired_differences(tmp_path):
+    doc = _doc(tmp_path, {"euler": (0, 1, 2), "quaternion": (0, 1, 2)})
+    g = rep.groups(doc)
+    d = rep.difference(g[("office", "euler", "adam")], g[("office", "quaternion", "adam")])
+    # position: +0.2 m every seed (constant, resolved); orientation: -1.0, -0.9, -0.8
+    assert d["median_position_m"]["mean_diff"] == pytest.approx(0.2)
+    assert d["median_position_m"]["resolved"]
+    assert d["median_orientation_deg"]["mean_diff"] == pytest.approx(-0.9)
+    assert d["median_orientation_deg"]["resolved"]
+    md = rep.study_md(doc)
+    assert "| Office | adam | Euler ZYX − quaternion | +0.200 m [+0.200, +0.200], p = 0.000, " \
+           "**resolved** |" in md
+    t1 = rep.table1_md(doc)
+    assert "| Office | 0.50 m, 7.0° | 0.70 m, 6.0° | yes / yes |" in t1
+    assert "| Chess | not yet run | not yet run | — |" in t1
+    assert rep.plot(doc, tmp_path / "f.png").stat().st_size > 1000
+
+
+def test_adagrad_solver_and_seeded_data_order(tmp_path):
+    from posenet_euler.caffe.io import read_net_param, read_solver_param
+    from posenet_euler.paper.experiment import model_spec
+    from posenet_euler.paper.proxy_train import adagrad_solver, seed_data_order
+
+    sp = read_solver_param(model_spec("posenet_euler_small").solver)
+    adagrad_solver(sp)
+    assert (sp.type, sp.lr_policy, sp.weight_decay) == ("AdaGrad", "step", 0.5)
+    assert sp.base_lr == pytest.approx(1e-3)
+    assert not sp.HasField("momentum") and not len(sp.stepvalue) and sp.gamma == 1.0
+    adagrad_solver(sp, lr=0.01, wd=1e-4)
+    assert (sp.base_lr, sp.weight_decay) == (pytest.approx(0.01), pytest.approx(1e-4))
+    tv = tmp_path / "train_val.prototxt"
+    tv.write_text(model_spec("posenet_euler_small").train_val.read_text())
+    seed_data_order(tv, 123)
+    skips = [(lp.include[0].phase, lp.data_param.rand_skip)
+             for lp in read_net_param(tv).layer if lp.type == "Data"]
+    assert skips == [(0, 123), (1, 0)]
