@@ -129,8 +129,10 @@ PROXY_SCENES ?= chess,fire,heads,office,pumpkin,redkitchen,stairs
 PROXY_METHODS ?= euler,euler_yzx,quaternion,quaternion_learned,euler_learned,rot6d
 PROXY_SOLVERS ?= adam,adagrad
 PROXY_ADAGRAD ?=
+PROXY_JOBS ?=
 PROXY_MODEL = $(if $(filter paper,$(MODEL)),paper,small)
-PROXY_FLAGS = --every $(PROXY_EVERY) --iterations $(PROXY_ITERS) --data $(DATA)/proxy
+PROXY_FLAGS = --every $(PROXY_EVERY) --iterations $(PROXY_ITERS) --data $(DATA)/proxy \
+    $(if $(PROXY_JOBS),--jobs $(PROXY_JOBS))
 proxy-need-trainval:
 	@test -n "$(TRAINVAL)" || { echo "make $(MAKECMDGOALS): set TRAINVAL=DIR, the folder of PoseNet's <scene>_train.txt / <scene>_val.txt"; exit 2; }
 table1-proxy: $(STAMP) proxy-need-trainval

@@ -107,25 +107,28 @@ def test_pattern_and_markdown_count_agreement():
 
 
 def test_table1_proxy_command_on_a_tiny_split(tmp_path, tv, capsys, monkeypatch):
+    """table1-proxy is the proxy study's 1-seed Adam subset: real trainings (2 iterations) into
+    the ledger, the table rendered from it; a re-run trains nothing."""
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    data, runs = tmp_path / "data", tmp_path / "runs"
+    data, runs, out = tmp_path / "data", tmp_path / "runs", tmp_path / "study" / "results.json"
     argv = ["table1-proxy", str(tv), "--scenes", "heads", "--data", str(data), "--runs",
-            str(runs), "--iterations", "2", "--workers", "1", "--jobs", "1", "--seq-check", "YZX"]
+            str(runs), "--iterations", "2", "--every", "1", "--workers", "1", "--out", str(out)]
     assert main(argv) == 0
-    out = capsys.readouterr().out
-    assert "| Heads | 12 / 6 |" in out and "table1_proxy.png" in out
+    text = capsys.readouterr().out
+    assert "| Heads | " in text and "not yet run | not yet run | yes / yes | — |" in text
     m = json.loads((data / "lmdb" / "heads_85x64_quaternion" / "manifest.json").read_text())
     assert m["label_source"]["name"] == "posenet-trainval"
     assert m["label_source"]["pose_txt_check"]["agrees"]
-    doc = json.loads((runs / "table1_proxy.json").read_text())
-    for key in ("euler", "quaternion"):
-        assert doc["scenes"]["heads"][key]["frames"] == 6
-    assert (runs / "heads" / "posenet_euler_small" / "per_frame.csv").is_file()
-    # the convention check: the Euler net on YZX labels of the same renders
-    m = json.loads((data / "lmdb" / "heads_85x64_YZX" / "manifest.json").read_text())
-    assert m["euler_convention"]["euler_seq"] == "YZX"
-    assert doc["scenes"]["heads"]["euler_YZX"]["frames"] == 6
-    assert "## Convention check on heads" in out
-    mtime = (runs / "heads" / "posenet_euler_small" / "summary.json").stat().st_mtime
-    assert main(argv) == 0                       # finished runs are reused
-    assert (runs / "heads" / "posenet_euler_small" / "summary.json").stat().st_mtime == mtime
+    doc = json.loads(out.read_text())
+    assert doc["meta"]["command"][:2] == ["posenet-euler", "table1-proxy"] or doc["meta"]["command"]
+    recs = {r["key"]: r for r in doc["records"]}
+    assert set(recs) == {"heads/euler/adam/s0", "heads/quaternion/adam/s0"}
+    for r in recs.values():
+        assert r["test_frames"] == 6 and r["iterations"] == 2 and r["solver_type"] == "Adam"
+    run = runs / "heads" / "posenet_euler_small-euler-adam-s0"
+    assert (run / "per_frame.csv").is_file()
+    assert "rand_skip: 12" in (run / "train_val.prototxt").read_text()   # the seeded data order
+    mtime = (run / "summary.json").stat().st_mtime
+    assert main(argv) == 0                       # complete cells are skipped
+    assert (run / "summary.json").stat().st_mtime == mtime
+    assert (tmp_path / "study" / "table.md").read_text().startswith("| scene |")

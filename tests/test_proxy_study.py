@@ -113,7 +113,7 @@ def test_a_missing_seed_is_reported_not_averaged(tmp_path):
     q = rep.cell_stats(g[("office", "quaternion", "adam")])
     assert q["median_position_m"]["mean"] == pytest.approx(0.51)
     assert "| Office | quaternion β 500 | 0.510 m [" in md
-    assert "| Chess | Euler ZYX | — | — | not yet run |" in md
+    assert "| Chess | Euler ZYX |" not in md and "Chess Euler ZYX, " in md   # listed as not run
     assert "| Office | adam | Euler ZYX − quaternion | — | 2 of 3 seeds (seed 2 missing) |" in md
 
 
@@ -130,8 +130,9 @@ def test_complete_cells_get_paired_differences(tmp_path):
     assert "| Office | adam | Euler ZYX − quaternion | +0.200 m [+0.200, +0.200], p = 0.000, " \
            "**resolved** |" in md
     t1 = rep.table1_md(doc)
-    assert "| Office | 0.50 m, 7.0° | 0.70 m, 6.0° | yes / yes |" in t1
-    assert "| Chess | not yet run | not yet run | — |" in t1
+    assert "| Office | 0.48 m, 3.8° | 0.74 m, 9.9° | 0.50 m, 7.0° | 0.70 m, 6.0° | no / yes | " \
+           "yes / yes |" in t1                     # the paper's Table 1 medians beside
+    assert "| Chess | 0.32 m, 8.1° | 0.56 m, 5.8° | not yet run | not yet run | yes / yes | — |" in t1
     assert rep.plot(doc, tmp_path / "f.png").stat().st_size > 1000
 
 
@@ -153,3 +154,36 @@ def test_adagrad_solver_and_seeded_data_order(tmp_path):
     skips = [(lp.include[0].phase, lp.data_param.rand_skip)
              for lp in read_net_param(tv).layer if lp.type == "Data"]
     assert skips == [(0, 123), (1, 0)]
+
+
+def test_two_jobs_run_every_cell_once_and_resume(tmp_path):
+    ledger = tmp_path / "results.json"
+    stages = st.plan(scenes=("office", "heads"), methods=("euler", "quaternion"),
+                     solvers=("adam",), seeds=(0,))
+    fake = Fake()
+    st.run_study(stages, ledger=ledger, settings=SETTINGS, provenance=Provenance([], SETTINGS),
+                 trainer=fake, jobs=2, stop_after=3)
+    assert sorted(fake.calls) == sorted(["office/euler/adam/s0", "office/quaternion/adam/s0",
+                                         "heads/euler/adam/s0"])
+    fake2 = Fake()
+    st.run_study(stages, ledger=ledger, settings=SETTINGS, provenance=Provenance([], SETTINGS),
+                 trainer=fake2, jobs=2)
+    assert fake2.calls == ["heads/quaternion/adam/s0"]
+    assert len(read_results(ledger)["records"]) == 4
+
+
+def test_forward_macs_closed_form_and_gpu_estimate(tmp_path):
+    from posenet_euler.paper.proxy_paper import forward_macs, gpu_estimate
+
+    p = tmp_path / "net.prototxt"
+    p.write_text('layer { name: "in" type: "Input" top: "data" input_param { shape { dim: 1 '
+                 'dim: 3 dim: 8 dim: 8 } } }\n'
+                 'layer { name: "c" type: "Convolution" bottom: "data" top: "c" '
+                 'convolution_param { num_output: 4 kernel_size: 3 pad: 1 } }\n'
+                 'layer { name: "f" type: "InnerProduct" bottom: "c" top: "f" '
+                 'inner_product_param { num_output: 5 } }\n')
+    r = forward_macs(p)
+    assert r["by_type"] == {"Convolution": 4 * 3 * 9 * 8 * 8, "InnerProduct": 4 * 8 * 8 * 5}
+    g = gpu_estimate(1e9, batch=10, iterations=100, cells=2, tflops=1.0)
+    assert g["flop_per_iteration"] == 6e10 and g["s_per_iteration"] == pytest.approx(0.06)
+    assert g["hours"] == pytest.approx(2 * 100 * 0.06 / 3600)

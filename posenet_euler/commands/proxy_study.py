@@ -19,7 +19,7 @@ def _ints(text: str) -> tuple[int, ...]:
     return tuple(int(t) for t in text.split(",") if t != "")
 
 
-def add_common(p, *, out: str) -> None:
+def add_common(p, *, out: str, jobs: int = 1) -> None:
     """The options proxy-study and table1-proxy share."""
     p.add_argument("trainval", metavar="DIR",
                    help="folder of PoseNet's <scene>_train.txt / <scene>_val.txt")
@@ -30,6 +30,8 @@ def add_common(p, *, out: str) -> None:
     p.add_argument("--out", default=out, help="the ledger (results file) to write and resume")
     p.add_argument("--workers", type=int, default=2, help="render and LMDB processes")
     p.add_argument("--threads", type=int, default=1, help="torch threads per training")
+    p.add_argument("--jobs", type=int, default=jobs,
+                   help=f"cells trained at a time, each in its own process (default {jobs})")
     p.add_argument("--make", default=None, help=argparse.SUPPRESS)
 
 
@@ -52,6 +54,11 @@ def register(sub):
                    help="base_lr of the adagrad cells (default: the paper solver's, 1e-3)")
     p.add_argument("--adagrad-wd", type=float, default=None,
                    help="weight_decay of the adagrad cells (default: the paper solver's, 0.5)")
+    p.add_argument("--report", action="store_true",
+                   help="train nothing: render the ledger's table and figure as they stand")
+    p.add_argument("--loss-curves", metavar="PNG", default=None,
+                   help="with --report: also plot the training loss of every cell of the "
+                        "ledger (from its run folder's train.log) into PNG")
     p.set_defaults(func=run, _parser=p)
     return p
 
@@ -63,6 +70,13 @@ def make_info(args, target: str) -> dict | None:
 def run(args) -> int:
     from ..paper import proxy_study, proxy_study_report as report
 
+    if args.report:
+        if args.loss_curves:
+            from ..paper.proxy_train import loss_curves
+            from ..results import read_results
+            png = loss_curves(read_results(args.out).get("records", []), args.loss_curves)
+            print(f"wrote {png}" if png else f"no train.log beside the cells of {args.out}")
+        return finish(args.out, report.study_md)
     solvers = (args.solvers.split(",") if args.solvers else
                (["adagrad"] if args.model == "paper" else list(proxy_study.SOLVERS)))
     seeds = _ints(args.seeds)
@@ -71,7 +85,7 @@ def run(args) -> int:
         solvers=tuple(solvers), seeds=seeds, study_seeds=max(3, len(seeds)),
         iterations=args.iterations, every=args.every, family=args.model, data=args.data,
         runs=args.runs, out=args.out, adagrad_lr=args.adagrad_lr, adagrad_wd=args.adagrad_wd,
-        workers=args.workers, threads=args.threads, command=["posenet-euler", *sys.argv[1:]],
+        workers=args.workers, threads=args.threads, jobs=args.jobs, command=["posenet-euler", *sys.argv[1:]],
         make=make_info(args, "proxy-study"))
     return finish(args.out, report.study_md)
 

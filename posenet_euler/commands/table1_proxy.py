@@ -17,7 +17,8 @@ def register(sub):
     p = sub.add_parser("table1-proxy", help="Table 1 proxy: the synthetic room along the real "
                                             "7-Scenes trajectories, both small nets, seed 0",
                        description=__doc__)
-    add_common(p, out="experiments/proxy_study/results.json")
+    # two cells at a time, one torch thread each: 15 cells in about 30 min on 2 cores
+    add_common(p, out="experiments/proxy_study/results.json", jobs=2)
     p.add_argument("--scenes", default=None, help="comma-separated scenes (default: all seven)")
     p.set_defaults(func=run, _parser=p)
     return p
@@ -30,6 +31,6 @@ def run(args) -> int:
     proxy_study.study(args.trainval, scenes=scenes, methods=("euler", "euler_yzx", "quaternion"),
                       solvers=("adam",), seeds=(0,), iterations=args.iterations, every=args.every,
                       data=args.data, runs=args.runs, out=args.out, workers=args.workers,
-                      threads=args.threads, command=["posenet-euler", *sys.argv[1:]],
+                      threads=args.threads, jobs=args.jobs, command=["posenet-euler", *sys.argv[1:]],
                       make=make_info(args, "table1-proxy"))
     return finish(args.out, report.table1_md)

@@ -160,14 +160,20 @@ def render_proxy_scene(scene: str, trainval_dir, out, every: int = 1, workers: i
         for split, name in (("train", "TrainSplit.txt"), ("test", "TestSplit.txt")):
             seqs = sorted({f.name.split("/")[0] for f in sc.frames[split]})
             (tmp / name).write_text("".join(f"sequence{int(s[4:])}\n" for s in seqs))
+        from ..data.progress import Progress
+        log.info(f"proxy {scene}: rendering {len(tasks)} frames at {size[0]}x{size[1]} "
+                 f"(1 in {every} of the split files, {workers} process(es))")
+        prog = Progress(len(tasks), f"Rendering {scene}")
         if workers <= 1:
             for t in tasks:
                 _render_task(t)
+                prog.update()
         else:
             ctx = multiprocessing.get_context("spawn")
             with ctx.Pool(workers, initializer=_worker_init) as pool:
                 for _ in pool.imap_unordered(_render_task, tasks, chunksize=16):
-                    pass
+                    prog.update()
+        prog.close()
         info = {"scene": scene, "every": every, "frames": {s: len(sc.frames[s]) for s in sc.frames},
                 "size": list(size), "render_scale": render_scale, "hall_scale": HALL_SCALE,
                 "placement_A": place["A"].tolist(), "violations": place["violations"],
@@ -235,58 +241,6 @@ def scale_schedule(solver_path, shipped_path) -> None:
     del sp.stepvalue[:]
     sp.stepvalue.extend(steps)
     atomic_write(solver_path, text_format.MessageToString(sp))
-
-
-def _train_one(task: dict) -> tuple[str, str, dict]:
-    """Prepare, train and evaluate one run (in a pool process: one torch thread, because two
-    runs share the two cores; with two threads each, a run under contention slowed from 5.3 to
-    0.8 iterations/s, OpenMP's spin-waits)."""
-    from . import experiment
-
-    if task.get("threads"):
-        import torch
-        torch.set_num_threads(task["threads"])
-    r = experiment.prepare(task["scene"], task["model"], runs=task["runs"], data=task["data"],
-                           iterations=task["iterations"], orientation_weight=task["beta"],
-                           workers=1, tag=task.get("tag"), euler_seq=task.get("euler_seq", "ZYX"))
-    scale_schedule(r.solver, r.spec.solver)
-    weights = experiment.train(r)
-    return task["scene"], task["key"], experiment.evaluate_run(r, weights, plots=False)
-
-
-def train_all(scenes, *, data, runs, iterations=None, beta: float = 500.0, jobs: int = 2,
-              retrain: bool = False, seq_check: tuple[str, str] | None = None) -> dict:
-    """Train and evaluate both small nets on every scene, ``jobs`` runs at a time (one torch
-    thread each); a run whose summary.json exists is reused unless ``retrain``.
-    ``seq_check`` = (scene, SEQ) also trains the Euler net on that scene's labels in sequence SEQ
-    (key ``euler_SEQ``, run folder ``posenet_euler_small-seqSEQ``): the same images and poses,
-    only the convention changed. Returns {scene: {"euler": summary, "quaternion": summary}}."""
-    out: dict = {s: {} for s in scenes}
-    runs_todo = [(scene, key, model, None) for scene in scenes for key, model in MODELS]
-    if seq_check:
-        runs_todo.append((seq_check[0], f"euler_{seq_check[1]}", MODELS[0][1], seq_check[1]))
-    tasks = []
-    for scene, key, model, seq in runs_todo:
-        folder = model + (f"-seq{seq}" if seq else "")
-        summary = Path(runs) / scene / folder / "summary.json"
-        if summary.is_file() and not retrain:
-            out[scene][key] = json.loads(summary.read_text())
-            continue
-        tasks.append({"scene": scene, "key": key, "model": model, "runs": str(runs),
-                      "data": str(data), "iterations": iterations,
-                      "beta": beta if key == "quaternion" else None,
-                      "threads": 1 if jobs > 1 else None,
-                      **({"tag": f"seq{seq}", "euler_seq": seq} if seq else {})})
-    tasks.sort(key=lambda t: "tag" in t)          # the check last: the table comes first
-    if jobs > 1 and len(tasks) > 1:
-        ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(min(jobs, len(tasks))) as pool:
-            done = list(pool.imap_unordered(_train_one, tasks))
-    else:
-        done = [_train_one(t) for t in tasks]
-    for scene, key, summary in done:
-        out[scene][key] = summary
-    return out
 
 
 def write_json(path, doc) -> None:

@@ -159,55 +159,75 @@ def _fmt(s: float) -> str:
 
 
 def run_study(stages, *, ledger, settings: dict, provenance, trainer, prepare=None,
-              default_cell_s: float = 180.0, stop_after: int | None = None) -> dict:
+              default_cell_s: float = 180.0, stop_after: int | None = None,
+              jobs: int = 1) -> dict:
     """Run every cell of ``stages`` without a record in ``ledger``, writing the ledger after each
-    (atomically, so a stop loses at most the running cell); returns the final document.
+    (atomically, so a stop loses at most the running cells); returns the final document.
 
-    ``trainer(cell) -> dict`` trains and evaluates one cell (:func:`.proxy_train.train_cell`, or
-    a fake in tests); ``prepare(scene)`` renders the scene and builds its LMDBs before its first
-    cell (None: nothing to prepare). ``stop_after``: at most that many cells this call (tests)."""
+    ``trainer(cell) -> dict`` trains and evaluates one cell (:func:`.proxy_train.train_in_process`,
+    or a fake in tests); ``prepare(scene)`` renders the scene and builds its LMDBs before its first
+    cell (None: nothing to prepare). ``jobs`` cells of a stage run at a time (threads, each
+    waiting on its trainer's process). ``stop_after``: at most that many cells this call."""
+    from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+
     from ..results import write_results
 
     check_settings(ledger, settings)
     records = load_ledger(ledger)
+    Path(ledger).parent.mkdir(parents=True, exist_ok=True)
     all_cells = [c for _, cs in stages for c in cs]
     todo = [c for c in all_cells if c.key not in records]
     cell_s: dict[str, list[float]] = {}
     for r in records.values():
         cell_s.setdefault(r["method"], []).append(r["wall_s"])
+
+    def left_s(cells):
+        return expected_seconds(cell_s, default_cell_s, cells) / max(1, jobs)
+
     log.info(f"proxy-study: {len(all_cells)} cells in {len(stages)} stages, "
              f"{len(all_cells) - len(todo)} complete in {ledger}, {len(todo)} to run; expected "
-             f"{_fmt(expected_seconds(cell_s, default_cell_s, todo))} "
-             f"({settings.get('iterations')} iterations a cell, one at a time)")
+             f"{_fmt(left_s(todo))} ({settings.get('iterations')} iterations a cell, {jobs} at "
+             f"a time)")
     prepared: set[str] = set()
-    ran = 0
+    budget = len(todo) if stop_after is None else min(stop_after, len(todo))
     t0 = time.monotonic()
-    for i, (name, cells) in enumerate(stages, 1):
-        left = [c for c in cells if c.key not in records]
-        log.info(f"proxy-study: stage {i}/{len(stages)} ({name}): {len(cells)} cells, "
-                 f"{len(cells) - len(left)} complete" + (", skipped" if not left else ""))
-        for j, cell in enumerate(left, 1):
-            if stop_after is not None and ran >= stop_after:
-                return _document(records, settings)
-            if prepare and cell.scene not in prepared:
-                prepare(cell.scene)
-                prepared.add(cell.scene)
-            start = time.monotonic()
-            figures = trainer(cell)
-            wall = round(time.monotonic() - start, 1)
-            rec = {"key": cell.key, **asdict(cell), **figures, "wall_s": wall}
-            records[cell.key] = rec
-            cell_s.setdefault(cell.method, []).append(wall)
-            ran += 1
-            write_results(ledger, _document(records, settings), provenance)
-            stage_left = expected_seconds(cell_s, default_cell_s, left[j:])
-            all_left = expected_seconds(cell_s, default_cell_s,
-                                        [c for c in all_cells if c.key not in records])
-            log.info(f"proxy-study: stage {i}/{len(stages)} ({name}) cell {j}/{len(left)} "
-                     f"{cell.key}: {figures['median_position_m']:.3f} m, "
-                     f"{figures['median_orientation_deg']:.2f}° in {wall:.0f} s; stage left "
-                     f"~{_fmt(stage_left)}, study left ~{_fmt(all_left)} "
-                     f"({_fmt(time.monotonic() - t0)} so far)")
+
+    def timed(cell):
+        start = time.monotonic()
+        figures = trainer(cell)
+        return figures, round(time.monotonic() - start, 1)
+
+    with ThreadPoolExecutor(max(1, jobs)) as pool:
+        for i, (name, cells) in enumerate(stages, 1):
+            left = [c for c in cells if c.key not in records]
+            log.info(f"proxy-study: stage {i}/{len(stages)} ({name}): {len(cells)} cells, "
+                     f"{len(cells) - len(left)} complete" + (", skipped" if not left else ""))
+            queue, running, done = list(left), {}, 0
+            while (queue and budget) or running:
+                while queue and budget and len(running) < max(1, jobs):
+                    cell = queue.pop(0)
+                    budget -= 1
+                    if prepare and cell.scene not in prepared:
+                        prepare(cell.scene)
+                        prepared.add(cell.scene)
+                    running[pool.submit(timed, cell)] = cell
+                finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    cell = running.pop(fut)
+                    figures, wall = fut.result()
+                    records[cell.key] = {"key": cell.key, **asdict(cell), **figures,
+                                         "wall_s": wall}
+                    cell_s.setdefault(cell.method, []).append(wall)
+                    done += 1
+                    write_results(ledger, _document(records, settings), provenance)
+                    log.info(f"proxy-study: stage {i}/{len(stages)} ({name}) cell {done}/"
+                             f"{len(left)} {cell.key}: {figures['median_position_m']:.3f} m, "
+                             f"{figures['median_orientation_deg']:.2f}° in {wall:.0f} s; stage "
+                             f"left ~{_fmt(left_s(queue + list(running.values())))}, study left "
+                             f"~{_fmt(left_s([c for c in all_cells if c.key not in records]))} "
+                             f"({_fmt(time.monotonic() - t0)} so far)")
+            if not budget and queue:
+                break
     return _document(records, settings)
 
 
@@ -229,8 +249,8 @@ def study(trainval, *, scenes=SCENES, methods=tuple(METHODS), solvers=SOLVERS, s
           study_seeds: int = 3, iterations: int | None = 1500, every: int = 2,
           family: str = "small", data="data/proxy", runs="runs/proxy_study",
           out="experiments/proxy_study/results.json", adagrad_lr=None, adagrad_wd=None,
-          workers: int = 2, threads: int = 1, command=(), make=None, trainer=None,
-          default_cell_s: float | None = None) -> dict:
+          workers: int = 2, threads: int = 1, jobs: int = 1, command=(), make=None,
+          trainer=None, default_cell_s: float | None = None) -> dict:
     """``posenet-euler proxy-study``: the cells of ``scenes`` x ``methods`` x ``solvers`` x
     ``seeds`` (:func:`plan`) into the ledger ``out`` (resuming it), each in its own process;
     then the table (``out``'s folder, ``table.md``) and the figure (``proxy_study.png``).
@@ -254,7 +274,7 @@ def study(trainval, *, scenes=SCENES, methods=tuple(METHODS), solvers=SOLVERS, s
                 "selection": {"scenes": list(scenes), "methods": list(methods),
                               "solvers": list(solvers), "seeds": list(seeds)},
                 "data": str(data), "runs": str(runs), "trainval": str(trainval),
-                "threads_per_training": threads}
+                "threads_per_training": threads, "jobs": jobs}
     cfg = {"data": str(data), "runs": str(runs), "iterations": iterations, "family": family,
            "adagrad_lr": adagrad_lr, "adagrad_wd": adagrad_wd, "threads": threads}
 
@@ -273,5 +293,5 @@ def study(trainval, *, scenes=SCENES, methods=tuple(METHODS), solvers=SOLVERS, s
     prov = Provenance(list(command), settings, make)
     doc = run_study(stages, ledger=out, settings=settings, provenance=prov,
                     trainer=trainer or (lambda cell: train_in_process(cell, cfg)),
-                    prepare=prepare, default_cell_s=default_cell_s)
+                    prepare=prepare, default_cell_s=default_cell_s, jobs=jobs)
     return doc

@@ -97,8 +97,12 @@ def study_md(doc: dict) -> str:
     for solver in _solvers(doc):
         lines += [f"Solver `{solver}`:", "", "| scene | method | median position | "
                   "median orientation | seeds |", "|---|---|---|---|---|"]
+        empty = []
         for (scene, method, sv), g in gs.items():
             if sv != solver:
+                continue
+            if not g["records"]:
+                empty.append(f"{PAPER_NAMES[scene]} {METHODS[method].label}")
                 continue
             s = cell_stats(g)
             name = f"| {PAPER_NAMES[scene]} | {METHODS[method].label} |"
@@ -107,6 +111,9 @@ def study_md(doc: dict) -> str:
             else:
                 lines.append(f"{name} {_iv(s[FIGS[0]], ' m', 3)} | {_iv(s[FIGS[1]], '°', 2)} | "
                              f"{s[FIGS[0]]['n']} |")
+        if empty:
+            lines += ["", f"Not yet run under `{solver}` ({len(empty)} cells, every seed): "
+                          + ", ".join(empty) + "."]
         lines.append("")
     lines += ["Differences to the quaternion net of the same scene and solver, paired over seeds "
               "(paired t-test, two-sided; resolved: p < 0.05, i.e. the 95 % interval of the "
@@ -117,7 +124,7 @@ def study_md(doc: dict) -> str:
         if method == "quaternion":
             continue
         q = gs.get((scene, "quaternion", solver))
-        if q is None:
+        if q is None or not (g["records"] or q["records"]):
             continue
         d = difference(g, q)
         name = f"| {PAPER_NAMES[scene]} | {solver} | {METHODS[method].label} − quaternion |"
@@ -130,25 +137,35 @@ def study_md(doc: dict) -> str:
 
 
 def table1_md(doc: dict) -> str:
-    """``make table1-proxy``'s table: seed 0, Adam, the paper's two losses and Office's YZX
-    labels, from the same ledger (a cell not yet run says so)."""
+    """``make table1-proxy``'s table: seed 0, Adam, the paper's two losses beside the paper's
+    Table 1 medians, and Office's YZX labels, from the same ledger (a cell not yet run says so)."""
+    from .table1 import load_paper
+
+    paper = {r.leaf.lower(): r for r in load_paper().rows}
     recs = {r["key"]: r for r in doc.get("records", [])}
-    lines = ["| scene | proxy quaternion (seed 0) | proxy Euler ZYX (seed 0) | "
-             "Euler better ori. / worse pos. |", "|---|---|---|---|"]
+    lines = ["| scene | paper PoseNet | paper Euler | proxy quaternion (seed 0) | "
+             "proxy Euler ZYX (seed 0) | Euler better ori. / worse pos.: paper | proxy |",
+             "|---|---|---|---|---|---|---|"]
 
     def fmt(r):
         return f"{r['median_position_m']:.2f} m, {r['median_orientation_deg']:.1f}°" if r else \
             "not yet run"
 
+    def pat(q, e):
+        return (f"{'yes' if e[1] < q[1] else 'no'} / {'yes' if e[0] > q[0] else 'no'}")
+
     for scene in SCENES:
         q, e = recs.get(f"{scene}/quaternion/adam/s0"), recs.get(f"{scene}/euler/adam/s0")
-        pat = "—"
-        if q and e:
-            pat = (f"{'yes' if e['median_orientation_deg'] < q['median_orientation_deg'] else 'no'}"
-                   f" / {'yes' if e['median_position_m'] > q['median_position_m'] else 'no'}")
-        lines.append(f"| {PAPER_NAMES[scene]} | {fmt(q)} | {fmt(e)} | {pat} |")
+        p = paper.get(scene)
+        pq, pe = (p.number("posenet", "median"), p.number("euler", "median")) if p else (None,
+                                                                                          None)
+        proxy = pat(*[(r["median_position_m"], r["median_orientation_deg"]) for r in (q, e)]) \
+            if q and e else "—"
+        lines.append(f"| {PAPER_NAMES[scene]} | {pq[0]:.2f} m, {pq[1]:.1f}° | "
+                     f"{pe[0]:.2f} m, {pe[1]:.1f}° | {fmt(q)} | {fmt(e)} | {pat(pq, pe)} | "
+                     f"{proxy} |")
     y = recs.get("office/euler_yzx/adam/s0")
-    lines += ["", f"Office with YZX labels (seed 0): {fmt(y)}."]
+    lines += ["", f"Office with YZX labels (Euler net, seed 0): {fmt(y)}."]
     return "\n".join(lines) + "\n"
 
 
