@@ -59,7 +59,7 @@ def test_learned_weighting_defaults_and_formula_through_a_prototxt():
     out = net.forward(**f)
     lx = float(((f["a"] - f["b"]) ** 2).sum() / 8)
     lr = float(((f["c"] - f["d"]) ** 2).sum() / 8)
-    assert float(out["L"]) == pytest.approx(lx + lr * math.exp(3.0) - 3.0, rel=1e-6)
+    assert float(out["L"].detach()) == pytest.approx(lx + lr * math.exp(3.0) - 3.0, rel=1e-6)
     net.backward()
     gx, gr = (float(p.grad.detach()) for p in net.layer_dict["L"].blobs)
     assert gx == pytest.approx(1 - lx, rel=1e-5)               # dL/ds = 1 - L exp(-s)
@@ -71,7 +71,7 @@ def test_learned_weighting_with_s_zero_is_the_plain_sum():
     net = _net(INPUTS + 'layer { name: "L" type: "LearnedWeightingLoss" bottom: "lx" bottom: "lr" '
                         f'top: "L" {fill} }}')
     f = _feed(3)
-    assert float(net.forward(**f)["L"]) == pytest.approx(_plain(f), rel=1e-6)
+    assert float(net.forward(**f)["L"].detach()) == pytest.approx(_plain(f), rel=1e-6)
 
 
 def test_learned_weighting_gradcheck_float64():
@@ -194,3 +194,17 @@ def test_shipped_small_nets_build_train_and_deploy(model, label):
     out = Net(deploy, phase="TEST").forward(data=torch.randn(1, 3, 64, 64))
     assert out[rot].shape[1] == (6 if model == "posenet_6d_small" else label - 3)
     assert out[xyz].shape[1] == 3
+
+
+def test_evaluation_reads_a_6d_output_as_its_quaternion():
+    from posenet_euler.data.labels import quat_of_rotation
+    from posenet_euler.errors import DataError
+
+    R = Rotation.random(4, random_state=5)
+    M = R.as_matrix()
+    six = np.concatenate([2 * M[:, :, 0], M[:, :, 1] - 0.3 * M[:, :, 0]], 1)
+    q = quat_of_rotation(six)
+    ref = R.as_quat(scalar_first=True)
+    assert np.allclose(geometry.orientation_error_deg(q, ref), 0, atol=1e-6)
+    with pytest.raises(DataError, match="blob 'r'.*parallel"):
+        quat_of_rotation(np.array([[1.0, 0, 0, 2, 0, 0]]), where="blob 'r'")

@@ -187,3 +187,14 @@ def test_forward_macs_closed_form_and_gpu_estimate(tmp_path):
     g = gpu_estimate(1e9, batch=10, iterations=100, cells=2, tflops=1.0)
     assert g["flop_per_iteration"] == 6e10 and g["s_per_iteration"] == pytest.approx(0.06)
     assert g["hours"] == pytest.approx(2 * 100 * 0.06 / 3600)
+
+
+def test_solver_variants_name_their_adagrad_settings():
+    assert st.solver_overrides("adam") == {} and st.solver_overrides("adagrad") == {}
+    assert st.solver_overrides("adagrad-lr0.01") == {"lr": 0.01}
+    assert st.solver_overrides("adagrad-lr0.01-wd1e-4") == {"lr": 0.01, "wd": 1e-4}
+    with pytest.raises(UsageError, match="unknown solver 'sgd'"):
+        st.solver_overrides("sgd")
+    cells = [c for _, cs in st.plan(scenes=("heads",), methods=("euler",),
+                                    solvers=("adam", "adagrad-lr0.01"), seeds=(0,)) for c in cs]
+    assert [c.key for c in cells] == ["heads/euler/adam/s0", "heads/euler/adagrad-lr0.01/s0"]

@@ -22,6 +22,7 @@ so a stopped study has a 1-seed table before it has three seeds of anything.
 from __future__ import annotations
 
 import json
+import re
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -74,6 +75,25 @@ class Cell:
         return f"{self.scene}/{self.method}/{self.solver}/s{self.seed}"
 
 
+_NUM = r"[0-9.]+(?:[eE][+-]?[0-9]+)?"
+_VARIANT = re.compile(rf"^adagrad((?:-(?:lr|wd){_NUM})*)$")
+
+
+def solver_overrides(name: str) -> dict:
+    """{"lr": …, "wd": …} of a solver name: ``adam``, ``adagrad`` (as the paper ships it: {}) or
+    ``adagrad-lr0.01``, ``adagrad-lr0.01-wd0.0001`` (AdaGrad with that base_lr / weight_decay)."""
+    if name == "adam":
+        return {}
+    m = _VARIANT.match(name)
+    if not m:
+        raise UsageError(f"unknown solver '{name}' (solvers: adam, adagrad, or adagrad-lrX[-wdY] "
+                         f"for AdaGrad at another base_lr / weight_decay)")
+    try:
+        return {k: float(v) for k, v in re.findall(rf"-(lr|wd)({_NUM})", m.group(1))}
+    except ValueError:
+        raise UsageError(f"solver '{name}': not a number in it") from None
+
+
 def model_of(method: str, family: str) -> str | None:
     m = METHODS[method]
     return m.small if family == "small" else m.paper
@@ -87,8 +107,7 @@ def plan(scenes=SCENES, methods=tuple(METHODS), solvers=SOLVERS, seeds=(0, 1, 2)
         if m not in METHODS:
             raise UsageError(f"unknown method '{m}' (methods: {', '.join(METHODS)})")
     for s in solvers:
-        if s not in SOLVERS:
-            raise UsageError(f"unknown solver '{s}' (solvers: {', '.join(SOLVERS)})")
+        solver_overrides(s)
     bad = [s for s in scenes if s not in SCENES]
     if bad:
         raise UsageError(f"unknown scene(s) {', '.join(bad)} (scenes: {', '.join(SCENES)})")
@@ -116,7 +135,7 @@ def plan(scenes=SCENES, methods=tuple(METHODS), solvers=SOLVERS, seeds=(0, 1, 2)
 
 
 # Settings that define a cell's figures: a ledger made with others is another study.
-DEFINING = ("family", "every", "iterations", "beta", "render_size")
+DEFINING = ("family", "every", "iterations", "beta", "render_size", "adagrad")
 
 
 def load_ledger(path) -> dict:

@@ -34,7 +34,14 @@ def groups(doc: dict) -> dict:
     expected cells (a group with no record is there too, empty)."""
     recs = {r["key"]: r for r in doc.get("records", [])}
     out: dict = {}
-    for c in expected_cells(doc["meta"]["settings"]):
+    st = doc["meta"]["settings"]
+    cells = expected_cells(st)
+    known = {c.key for c in cells}
+    seeds = tuple(range(int(st.get("study_seeds", 3))))
+    for solver in sorted({r["solver"] for r in recs.values()} - set(st.get("solvers_all", ()))):
+        cells += [c for _, cs in plan(SCENES, tuple(METHODS), (solver,), seeds,
+                                      st.get("family", "small")) for c in cs if c.key not in known]
+    for c in cells:
         g = out.setdefault((c.scene, c.method, c.solver), {"seeds": [], "records": {}})
         g["seeds"].append(c.seed)
         if c.key in recs:
@@ -80,7 +87,9 @@ def _diff(t: dict, unit: str, nd: int) -> str:
 
 
 def _solvers(doc) -> list[str]:
-    return list(doc["meta"]["settings"].get("solvers_all", ("adam", "adagrad")))
+    """The study's solvers, then any other solver a record names (e.g. ``adagrad-lr0.01``)."""
+    out = list(doc["meta"]["settings"].get("solvers_all", ("adam", "adagrad")))
+    return out + sorted({r["solver"] for r in doc.get("records", [])} - set(out))
 
 
 def study_md(doc: dict) -> str:

@@ -76,7 +76,7 @@ def train_cell(cell, cfg: dict) -> dict:
     from ..files import atomic_write
     from . import experiment
     from .proxy import scale_schedule
-    from .proxy_study import METHODS, model_of
+    from .proxy_study import METHODS, model_of, solver_overrides
 
     if cfg.get("threads"):
         import torch
@@ -87,7 +87,7 @@ def train_cell(cell, cfg: dict) -> dict:
         raise ConfigError(f"method '{cell.method}' has no {cfg['family']} model")
     spec = experiment.model_spec(model)
     shipped = read_solver_param(spec.solver)
-    if cell.solver == "adam" and shipped.type != "Adam":
+    if cell.solver == "adam" and shipped.type != "Adam":  # the paper's nets ship AdaGrad
         raise ConfigError(f"model '{model}' ships {shipped.type}, not Adam: its study cells use "
                           f"solver 'adagrad'")
     tag = f"{cell.method}-{cell.solver}-s{cell.seed}"
@@ -95,10 +95,12 @@ def train_cell(cell, cfg: dict) -> dict:
                            iterations=cfg.get("iterations"), orientation_weight=method.beta,
                            seed=cell.seed, workers=1, euler_seq=method.euler_seq)
     sp = read_solver_param(r.solver)
+    over = solver_overrides(cell.solver)
+    lr, wd = over.get("lr", cfg.get("adagrad_lr")), over.get("wd", cfg.get("adagrad_wd"))
     if cell.solver == "adam":
         scale_schedule(r.solver, spec.solver)
-    elif shipped.type != "AdaGrad" or cfg.get("adagrad_lr") or cfg.get("adagrad_wd"):
-        adagrad_solver(sp, cfg.get("adagrad_lr"), cfg.get("adagrad_wd"))
+    elif shipped.type != "AdaGrad" or lr is not None or wd is not None:
+        adagrad_solver(sp, lr, wd)
         atomic_write(r.solver, text_format.MessageToString(sp))
     with LmdbReader(r.lmdb / "train_lmdb") as rd:
         n_train = len(rd)
