@@ -28,7 +28,7 @@ class Fake:
         return {"median_position_m": 0.5 + 0.2 * e + 0.01 * cell.seed,
                 "median_orientation_deg": 7.0 - 1.0 * e + 0.1 * cell.seed * (1 + e),
                 "mean_position_m": 0.6, "mean_orientation_deg": 8.0, "iterations": 10,
-                "solver_type": "Adam"}
+                "solver_type": "Adam", "base_lr": 0.002, "weight_decay": 1e-4}
 
 
 def test_plan_puts_office_first_and_seed_0_of_every_cell_first():
@@ -134,6 +134,8 @@ def test_complete_cells_get_paired_differences(tmp_path):
            "yes / yes |" in t1                     # the paper's Table 1 medians beside
     assert "| Chess | 0.32 m, 8.1° | 0.56 m, 5.8° | not yet run | not yet run | yes / yes | — |" in t1
     assert rep.plot(doc, tmp_path / "f.png").stat().st_size > 1000
+    rows = rep.records_md(doc)
+    assert "| Office | Euler ZYX | adam (lr 0.002, wd 0.0001) | 2 | 10 | 0.72 m | 6.4° |" in rows
 
 
 def test_adagrad_solver_and_seeded_data_order(tmp_path):

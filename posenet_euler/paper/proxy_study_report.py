@@ -219,3 +219,18 @@ def plot(doc: dict, out) -> Path | None:
     if not drawn:
         return None
     return save_figure(fig, out)
+
+
+def records_md(doc: dict) -> str:
+    """One row per record of a ledger (a probe's: no intervals, no averaging)."""
+    lines = ["| scene | method | solver | seed | iterations | median position | "
+             "median orientation | mean position | mean orientation |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in doc.get("records", []):
+        lines.append(f"| {PAPER_NAMES[r['scene']]} | {METHODS[r['method']].label} | "
+                     f"{r['solver']} (lr {r.get('base_lr', float('nan')):g}, wd "
+                     f"{r.get('weight_decay', float('nan')):g}) | {r['seed']} | "
+                     f"{r['iterations']} | {r['median_position_m']:.2f} m | "
+                     f"{r['median_orientation_deg']:.1f}° | {r['mean_position_m']:.2f} m | "
+                     f"{r['mean_orientation_deg']:.1f}° |")
+    return "\n".join(lines) + "\n"
