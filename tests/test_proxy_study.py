@@ -113,7 +113,9 @@ def test_a_missing_seed_is_reported_not_averaged(tmp_path):
     q = rep.cell_stats(g[("office", "quaternion", "adam")])
     assert q["median_position_m"]["mean"] == pytest.approx(0.51)
     assert "| Office | quaternion β 500 | 0.510 m [" in md
-    assert "| Chess | Euler ZYX |" not in md and "Chess Euler ZYX, " in md   # listed as not run
+    assert "| Chess | Euler ZYX |" not in md                  # no seed: listed as not run
+    assert "Euler ZYX (Chess, Fire, Heads, Pumpkin, RedKitchen, Stairs)" in md
+    assert "6-D (Gram–Schmidt) (7 scenes)" in md
     assert "| Office | adam | Euler ZYX − quaternion | — | 2 of 3 seeds (seed 2 missing) |" in md
 
 

@@ -111,7 +111,7 @@ def study_md(doc: dict) -> str:
             if sv != solver:
                 continue
             if not g["records"]:
-                empty.append(f"{PAPER_NAMES[scene]} {METHODS[method].label}")
+                empty.append((method, scene))
                 continue
             s = cell_stats(g)
             name = f"| {PAPER_NAMES[scene]} | {METHODS[method].label} |"
@@ -121,8 +121,13 @@ def study_md(doc: dict) -> str:
                 lines.append(f"{name} {_iv(s[FIGS[0]], ' m', 3)} | {_iv(s[FIGS[1]], '°', 2)} | "
                              f"{s[FIGS[0]]['n']} |")
         if empty:
-            lines += ["", f"Not yet run under `{solver}` ({len(empty)} cells, every seed): "
-                          + ", ".join(empty) + "."]
+            by: dict = {}
+            for method, scene in empty:
+                by.setdefault(method, []).append(PAPER_NAMES[scene])
+            lines += ["", f"Not yet run under `{solver}` (no seed of {len(empty)} cells): "
+                          + "; ".join(f"{METHODS[m].label} ({len(v)} scenes)" if len(v) == 7
+                                      else f"{METHODS[m].label} ({', '.join(v)})"
+                                      for m, v in by.items()) + "."]
         lines.append("")
     lines += ["Differences to the quaternion net of the same scene and solver, paired over seeds "
               "(paired t-test, two-sided; resolved: p < 0.05, i.e. the 95 % interval of the "

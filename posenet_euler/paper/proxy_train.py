@@ -153,4 +153,5 @@ def loss_curves(records: list[dict], out) -> Path | None:
     ax.set_ylabel("training loss (weighted sum, log)")
     ax.set_title("the small nets' training loss under each solver")
     ax.legend(fontsize=7)
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
     return save_figure(fig, out)
