@@ -202,3 +202,29 @@ def test_solver_variants_name_their_adagrad_settings():
     cells = [c for _, cs in st.plan(scenes=("heads",), methods=("euler",),
                                     solvers=("adam", "adagrad-lr0.01"), seeds=(0,)) for c in cs]
     assert [c.key for c in cells] == ["heads/euler/adam/s0", "heads/euler/adagrad-lr0.01/s0"]
+
+
+def test_report_renders_the_ledger_and_the_loss_curves(tmp_path, capsys):
+    from posenet_euler.cli import main
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "train.log").write_text("".join(
+        f"I1221 15:00:00.000000 1 base.py:287] Iteration {i} (1 iter/s, 20s/20 iters), "
+        f"loss = {100 / (1 + i)}\n" for i in range(0, 200, 20)))
+
+    class WithRun(Fake):
+        def __call__(self, cell):
+            return {**super().__call__(cell), "run": str(run)}
+
+    ledger = tmp_path / "study" / "results.json"
+    stages = st.plan(scenes=("heads",), methods=("euler",), solvers=("adam",), seeds=(0,))
+    st.run_study(stages, ledger=ledger, settings=SETTINGS, provenance=Provenance([], SETTINGS),
+                 trainer=WithRun())
+    png = tmp_path / "figs" / "loss.png"
+    assert main(["proxy-study", "DIR", "--out", str(ledger), "--report", "--loss-curves",
+                 str(png), "--with", str(ledger)]) == 0
+    out = capsys.readouterr().out
+    assert f"wrote {png}" in out and png.stat().st_size > 1000
+    assert "| Heads | Euler ZYX | — | — | 1 of 3 seeds (seeds 1, 2 missing) |" in out
+    assert (tmp_path / "study" / "table.md").read_text() in out

@@ -59,6 +59,8 @@ def register(sub):
     p.add_argument("--loss-curves", metavar="PNG", default=None,
                    help="with --report: also plot the training loss of every cell of the "
                         "ledger (from its run folder's train.log) into PNG")
+    p.add_argument("--with", dest="also", action="append", default=[], metavar="LEDGER",
+                   help="with --loss-curves: also the cells of this ledger (repeatable)")
     p.set_defaults(func=run, _parser=p)
     return p
 
@@ -74,7 +76,8 @@ def run(args) -> int:
         if args.loss_curves:
             from ..paper.proxy_train import loss_curves
             from ..results import read_results
-            png = loss_curves(read_results(args.out).get("records", []), args.loss_curves)
+            recs = [r for f in [args.out, *args.also] for r in read_results(f).get("records", [])]
+            png = loss_curves(recs, args.loss_curves)
             print(f"wrote {png}" if png else f"no train.log beside the cells of {args.out}")
         return finish(args.out, report.study_md)
     solvers = (args.solvers.split(",") if args.solvers else
