@@ -79,7 +79,7 @@ def run(args) -> int:
             recs = [r for f in [args.out, *args.also] for r in read_results(f).get("records", [])]
             png = loss_curves(recs, args.loss_curves)
             print(f"wrote {png}" if png else f"no train.log beside the cells of {args.out}")
-        return finish(args.out, report.study_md)
+        return finish(args.out, report.study_md, ledger_written=False)
     solvers = (args.solvers.split(",") if args.solvers else
                (["adagrad"] if args.model == "paper" else list(proxy_study.SOLVERS)))
     seeds = _ints(args.seeds)
@@ -93,7 +93,7 @@ def run(args) -> int:
     return finish(args.out, report.study_md)
 
 
-def finish(out, render) -> int:
+def finish(out, render, ledger_written: bool = True) -> int:
     """Render the ledger's table (printed and written beside it) and the figure."""
     from ..files import atomic_write
     from ..paper import proxy_study_report as report
@@ -105,5 +105,6 @@ def finish(out, render) -> int:
     atomic_write(folder / "table.md", text)
     png = report.plot(full, folder / "proxy_study.png")
     print(text)
-    print(f"wrote {out}, {folder / 'table.md'}" + (f" and {png}" if png else ""))
+    print(f"wrote {out + ', ' if ledger_written else ''}{folder / 'table.md'}"
+          + (f" and {png}" if png else ""))
     return 0
