@@ -12,14 +12,14 @@ from . import threads
 threads.prepare_environment()
 
 from .commands import (baseline, demo, eval, export, lmdb, plot_log, poses,  # noqa: E402
-                       predict, real_baselines, run, sweep, synth, table1, table1_proxy, test, time, train)
+                       predict, proxy_study, real_baselines, run, sweep, synth, table1, table1_proxy, test, time, train)
 from .errors import PosenetEulerError, TrainingStopped, UsageError  # noqa: E402
 from .files import describe_os_error  # noqa: E402
 
 # The command table, in --help order; each module has register(subparsers) and imports what it
 # needs only when it runs, so `posenet-euler --help` stays fast.
 COMMANDS = (train, test, time, lmdb, synth, run, baseline, demo, sweep, eval, table1, predict,
-            plot_log, poses, real_baselines, table1_proxy, export)
+            plot_log, poses, real_baselines, table1_proxy, proxy_study, export)
 
 
 # Flags that name a file or folder: an empty value is a mistake (a shell variable that was not

@@ -123,8 +123,8 @@ def _pose_text(T) -> str:
 
 
 def _render_task(task):
-    path, pose = task
-    img = render_frame(pose, SIZE[0], SIZE[1], scale=RENDER_SCALE)
+    path, pose, size, scale = task
+    img = render_frame(pose, size[0], size[1], scale=scale)
     if not cv2.imwrite(path, img[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1]):
         raise OSError(f"proxy: could not write {path}")
 
@@ -133,9 +133,11 @@ def _worker_init():
     cv2.setNumThreads(1)
 
 
-def render_proxy_scene(scene: str, trainval_dir, out, every: int = 1, workers: int = 2) -> dict:
+def render_proxy_scene(scene: str, trainval_dir, out, every: int = 1, workers: int = 2,
+                       size: tuple[int, int] = SIZE, render_scale: float = RENDER_SCALE) -> dict:
     """Render ``scene``'s real trajectories (every ``every``-th frame of each split file) into
-    the 7-Scenes folder ``out``; returns (and writes as ``proxy.json``) what was done."""
+    the 7-Scenes folder ``out`` at ``size`` (width, height; ray-cast at ``render_scale`` times
+    that); returns (and writes as ``proxy.json``) what was done."""
     t0 = time.perf_counter()
     out = Path(out)
     sc = trainval.load_trainval_scene(scene, trainval_dir, images=False, every=every)
@@ -159,20 +161,26 @@ def render_proxy_scene(scene: str, trainval_dir, out, every: int = 1, workers: i
             img = tmp / f.name
             img.parent.mkdir(exist_ok=True)
             img.with_name(img.name.replace(".color.png", ".pose.txt")).write_text(_pose_text(Tw))
-            tasks.append((str(img), Th))
+            tasks.append((str(img), Th, tuple(size), render_scale))
         for split, name in (("train", "TrainSplit.txt"), ("test", "TestSplit.txt")):
             seqs = sorted({f.name.split("/")[0] for f in sc.frames[split]})
             (tmp / name).write_text("".join(f"sequence{int(s[4:])}\n" for s in seqs))
+        from ..data.progress import Progress
+        log.info(f"proxy {scene}: rendering {len(tasks)} frames at {size[0]}x{size[1]} "
+                 f"(1 in {every} of the split files, {workers} process(es))")
+        prog = Progress(len(tasks), f"Rendering {scene}")
         if workers <= 1:
             for t in tasks:
                 _render_task(t)
+                prog.update()
         else:
             ctx = multiprocessing.get_context("spawn")
             with ctx.Pool(workers, initializer=_worker_init) as pool:
                 for _ in pool.imap_unordered(_render_task, tasks, chunksize=16):
-                    pass
+                    prog.update()
+        prog.close()
         info = {"scene": scene, "every": every, "frames": {s: len(sc.frames[s]) for s in sc.frames},
-                "size": list(SIZE), "render_scale": RENDER_SCALE, "hall_scale": HALL_SCALE,
+                "size": list(size), "render_scale": render_scale, "hall_scale": HALL_SCALE,
                 "placement_A": place["A"].tolist(), "violations": place["violations"],
                 "checked": place["checked"], "split_files": {k: str(v) for k, v in
                                                              sc.split_files.items()},
@@ -190,10 +198,12 @@ MODELS = (("euler", "posenet_euler_small"), ("quaternion", "posenet_quaternion_s
 
 
 def prepare_scene(scene: str, trainval_dir, *, data, every: int = 1, workers: int = 2,
-                  euler_seqs=("ZYX",)) -> dict:
-    """Render ``scene`` (unless rendered with the same ``every``) and build the LMDBs of both
-    small nets from the split files (``--labels posenet-trainval``; the Euler net's in each of
-    ``euler_seqs``); returns proxy.json."""
+                  euler_seqs=("ZYX",), builds=None, size: tuple[int, int] = SIZE,
+                  render_scale: float = RENDER_SCALE) -> dict:
+    """Render ``scene`` (unless rendered with the same ``every`` and ``size``) and build the
+    LMDBs from the split files (``--labels posenet-trainval``): ``builds`` [(model, Euler
+    sequence)], default both small nets (the Euler net's in each of ``euler_seqs``); an LMDB
+    whose manifest exists is kept. Returns proxy.json."""
     from ..data.lmdb_check import BUILD_KIND
     from ..data.lmdb_writer import BuildOptions, build_scene
     from . import experiment
@@ -201,16 +211,20 @@ def prepare_scene(scene: str, trainval_dir, *, data, every: int = 1, workers: in
     folder = Path(data) / "7scenes" / scene
     info_path = folder / "proxy.json"
     info = json.loads(info_path.read_text()) if info_path.is_file() else None
-    if info is None or info.get("every") != every:
-        info = render_proxy_scene(scene, trainval_dir, folder, every=every, workers=workers)
+    if info is None or info.get("every") != every or info.get("size", list(SIZE)) != list(size):
+        info = render_proxy_scene(scene, trainval_dir, folder, every=every, workers=workers,
+                                  size=size, render_scale=render_scale)
         for old in (Path(data) / "lmdb").glob(f"{scene}_*"):      # LMDBs of an earlier render
             if is_ours(old, BUILD_KIND):                          # only builds we made
                 shutil.rmtree(old, ignore_errors=True)
-    builds = [(MODELS[0][1], seq) for seq in euler_seqs] + [(MODELS[1][1], "ZYX")]
+    if builds is None:
+        builds = [(MODELS[0][1], seq) for seq in euler_seqs] + [(MODELS[1][1], "ZYX")]
     for model, seq in builds:
         spec = experiment.model_spec(model)
         db = experiment.lmdb_dir(data, scene, spec, seq)
         if not (db / "manifest.json").is_file():
+            log.info(f"proxy {scene}: building {db} ({spec.layout} labels, {seq}, "
+                     f"{spec.resize})")
             sc = trainval.load_trainval_scene(scene, trainval_dir, data=data, every=every)
             build_scene(sc, db, BuildOptions(layout=spec.layout, resize=spec.resize,
                                              workers=workers, progress=False, euler_seq=seq),
@@ -235,58 +249,6 @@ def scale_schedule(solver_path, shipped_path) -> None:
     del sp.stepvalue[:]
     sp.stepvalue.extend(steps)
     atomic_write(solver_path, text_format.MessageToString(sp))
-
-
-def _train_one(task: dict) -> tuple[str, str, dict]:
-    """Prepare, train and evaluate one run (in a pool process: one torch thread, because two
-    runs share the two cores; with two threads each, a run under contention slowed from 5.3 to
-    0.8 iterations/s, OpenMP's spin-waits)."""
-    from . import experiment
-
-    if task.get("threads"):
-        import torch
-        torch.set_num_threads(task["threads"])
-    r = experiment.prepare(task["scene"], task["model"], runs=task["runs"], data=task["data"],
-                           iterations=task["iterations"], orientation_weight=task["beta"],
-                           workers=1, tag=task.get("tag"), euler_seq=task.get("euler_seq", "ZYX"))
-    scale_schedule(r.solver, r.spec.solver)
-    weights = experiment.train(r)
-    return task["scene"], task["key"], experiment.evaluate_run(r, weights, plots=False)
-
-
-def train_all(scenes, *, data, runs, iterations=None, beta: float = 500.0, jobs: int = 2,
-              retrain: bool = False, seq_check: tuple[str, str] | None = None) -> dict:
-    """Train and evaluate both small nets on every scene, ``jobs`` runs at a time (one torch
-    thread each); a run whose summary.json exists is reused unless ``retrain``.
-    ``seq_check`` = (scene, SEQ) also trains the Euler net on that scene's labels in sequence SEQ
-    (key ``euler_SEQ``, run folder ``posenet_euler_small-seqSEQ``): the same images and poses,
-    only the convention changed. Returns {scene: {"euler": summary, "quaternion": summary}}."""
-    out: dict = {s: {} for s in scenes}
-    runs_todo = [(scene, key, model, None) for scene in scenes for key, model in MODELS]
-    if seq_check:
-        runs_todo.append((seq_check[0], f"euler_{seq_check[1]}", MODELS[0][1], seq_check[1]))
-    tasks = []
-    for scene, key, model, seq in runs_todo:
-        folder = model + (f"-seq{seq}" if seq else "")
-        summary = Path(runs) / scene / folder / "summary.json"
-        if summary.is_file() and not retrain:
-            out[scene][key] = json.loads(summary.read_text())
-            continue
-        tasks.append({"scene": scene, "key": key, "model": model, "runs": str(runs),
-                      "data": str(data), "iterations": iterations,
-                      "beta": beta if key == "quaternion" else None,
-                      "threads": 1 if jobs > 1 else None,
-                      **({"tag": f"seq{seq}", "euler_seq": seq} if seq else {})})
-    tasks.sort(key=lambda t: "tag" in t)          # the check last: the table comes first
-    if jobs > 1 and len(tasks) > 1:
-        ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(min(jobs, len(tasks))) as pool:
-            done = list(pool.imap_unordered(_train_one, tasks))
-    else:
-        done = [_train_one(t) for t in tasks]
-    for scene, key, summary in done:
-        out[scene][key] = summary
-    return out
 
 
 def write_json(path, doc) -> None:
