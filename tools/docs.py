@@ -36,7 +36,8 @@ BLOCK = re.compile(r"(?P<open><!-- results: (?P<path>\S+) render: (?P<func>[\w.]
 
 def documents(root: Path = REPO) -> list[Path]:
     return [root / "README.md", *sorted((root / "docs").glob("*.md")),
-            *sorted(root.glob("experiments/**/*.md")), root / "caffe_models" / "README.md"]
+            *sorted(p for p in root.glob("experiments/**/*.md") if p.name != "table.md"),
+            root / "caffe_models" / "README.md"]     # table.md: proxy-study's own output
 
 
 def render_block(path: str, func: str, root: Path = REPO) -> str:
