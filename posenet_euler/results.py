@@ -33,14 +33,23 @@ from .files import atomic_write
 REPO = Path(__file__).resolve().parents[1]
 
 
-def git_state(cwd: str | os.PathLike = REPO) -> tuple[str | None, bool]:
-    """(HEAD's commit, whether tracked files differ from it); (None, False) outside a checkout."""
+def git_state(cwd: str | os.PathLike = REPO, exclude=()) -> tuple[str | None, bool]:
+    """(HEAD's commit, whether tracked files differ from it); (None, False) outside a checkout.
+    ``exclude``: paths that do not count (the results file being written, which a run that
+    rewrites it part by part has changed by then)."""
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
                               timeout=10, cwd=cwd).stdout.strip() or None
-        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                                    capture_output=True, text=True, timeout=30,
-                                    cwd=cwd).stdout.strip()) if head else False
+        if not head:
+            return None, False
+        top = Path(subprocess.run(["git", "rev-parse", "--show-toplevel"], capture_output=True,
+                                  text=True, timeout=10, cwd=cwd).stdout.strip())
+        skip = {Path(os.path.abspath(p)) for p in exclude}
+        changed = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                                 capture_output=True, text=True, timeout=30,
+                                 cwd=cwd).stdout.splitlines()
+        dirty = any(Path(os.path.abspath(top / line[3:].split(" -> ")[-1])) not in skip
+                    for line in changed if line.strip())
         return head, dirty
     except (OSError, subprocess.SubprocessError):
         return None, False
@@ -88,8 +97,8 @@ class Provenance:
         self.date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
         self.load_start = load_now()
 
-    def meta(self, wall_s: float | None = None) -> dict:
-        commit, dirty = git_state()
+    def meta(self, wall_s: float | None = None, written=None) -> dict:
+        commit, dirty = git_state(exclude=[written] if written else ())
         return {"command": self.command, "make": self.make, "commit": commit, "dirty": dirty,
                 "settings": self.settings, "date": self.date, "machine": machine(),
                 "wall_s": round(time.monotonic() - self.started if wall_s is None else wall_s, 1),
@@ -166,7 +175,8 @@ META_KEYS = ("command", "make", "commit", "settings", "date", "machine", "wall_s
 def write_results(path: str | os.PathLike, figures: dict, provenance: Provenance | dict,
                   *, wall_s: float | None = None) -> Path:
     """``figures`` with its ``meta`` block into ``path`` (JSON, atomically)."""
-    meta = provenance.meta(wall_s) if isinstance(provenance, Provenance) else dict(provenance)
+    meta = (provenance.meta(wall_s, written=path) if isinstance(provenance, Provenance)
+            else dict(provenance))
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     body = {"meta": meta, **{k: v for k, v in figures.items() if k != "meta"}}
     return atomic_write(path, json.dumps(body, indent=1, sort_keys=False, allow_nan=False) + "\n",

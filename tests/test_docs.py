@@ -145,3 +145,20 @@ def test_the_makefile_lines_quoted_in_readme_are_todays():
         start = make.index(next(m for m in make if m.startswith(f"{target}:")))
         recipe = next(i for i in range(start + 1, len(make)) if "$(CLI)" in make[i])
         assert int(line) == recipe + 1, f"README quotes Makefile:{line} for {target}"
+
+
+def test_git_state_does_not_count_the_results_file_being_written(tmp_path):
+    from posenet_euler.results import git_state
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+    run = lambda *a: subprocess.run(["git", *a], cwd=tmp_path, check=True, capture_output=True)
+    run("init", "-q")
+    (tmp_path / "code.py").write_text("x = 1\n")
+    (tmp_path / "results.json").write_text("{}\n")
+    run("add", "."), run("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "c")
+    assert git_state(tmp_path)[1] is False
+    (tmp_path / "results.json").write_text('{"a": 1}\n')      # rewritten part by part by the run
+    assert git_state(tmp_path)[1] is True
+    assert git_state(tmp_path, exclude=[tmp_path / "results.json"])[1] is False
+    (tmp_path / "code.py").write_text("x = 2\n")               # the code itself changed: dirty
+    assert git_state(tmp_path, exclude=[tmp_path / "results.json"])[1] is True
