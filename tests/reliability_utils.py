@@ -58,3 +58,27 @@ def golden_solver(tmp: Path, golden_dir, *extra: str) -> Path:
                  "solver_data_list.txt", *extra):
         shutil.copy(Path(golden_dir) / "solvers" / name, tmp / name)
     return tmp / "sgd_step.solver.prototxt"
+
+
+def signal_when(proc, marker: str, *, within: float = 200, wait: float = 120, send=None,
+                stop=None) -> str:
+    """Read ``proc``'s stderr until a line holds ``marker``, then signal it (``send()``, default
+    SIGINT to ``proc`` alone: never to the test process), wait for it to end and return all it
+    wrote to stderr; ``proc`` is killed (``stop()``, default SIGKILL to ``proc``) if anything goes
+    wrong first."""
+    import signal
+    import time
+    lines, rest = [], ""
+    try:
+        deadline = time.monotonic() + within
+        for line in proc.stderr:
+            lines.append(line)
+            if marker in line:
+                (send or (lambda: proc.send_signal(signal.SIGINT)))()
+                break
+            assert time.monotonic() < deadline, "".join(lines)
+        _, rest = proc.communicate(timeout=wait)
+    finally:
+        if proc.poll() is None:
+            (stop or proc.kill)()
+    return "".join(lines) + rest

@@ -12,6 +12,7 @@ from posenet_euler.paper.baseline import mean_pose_baseline, mean_quaternion
 from posenet_euler.cli import main
 from posenet_euler.data.fixtures import make_7scenes
 from posenet_euler.pose.metrics import summarize_errors
+from reliability_utils import signal_when
 
 
 @pytest.fixture()
@@ -216,20 +217,7 @@ def test_ctrl_c_says_where_it_stopped_and_resume_continues_bitwise(tiny):
                        text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     proc = subprocess.Popen(base + ["--tag", "cut"], env=_env(), stderr=subprocess.PIPE, text=True)
-    lines = []
-    try:
-        deadline = time.monotonic() + 200
-        for line in proc.stderr:
-            lines.append(line)
-            if "] Iteration 0 (" in line:      # the first display line, after the test
-                proc.send_signal(signal.SIGINT)
-                break
-            assert time.monotonic() < deadline, "".join(lines)
-        _, rest = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    err = "".join(lines) + rest
+    err = signal_when(proc, "] Iteration 0 (", within=200, wait=120)
     assert proc.returncode == 130, err[-2000:]
     assert "usage:" not in err and "error:" not in err
     last = err.strip().splitlines()[-1]
@@ -301,20 +289,9 @@ def test_demo_ctrl_c_names_make_demo_resume_and_resume_reaches_the_table(tiny, m
                                      [sys.executable, "-m", "posenet_euler", *argv]) + "\n")
     proc = subprocess.Popen(["make", "-s", "demo", "ITERS=6"], env=_env(), cwd=runs.parent,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
-    lines = []
-    try:
-        deadline = time.monotonic() + 200
-        for line in proc.stderr:
-            lines.append(line)
-            if "] Iteration 0 (" in line:
-                os.killpg(proc.pid, signal.SIGINT)       # the child's group only
-                break
-            assert time.monotonic() < deadline, "".join(lines)
-        _, rest = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-    err = "".join(lines) + rest
+    err = signal_when(proc, "] Iteration 0 (", within=200, wait=120,
+                      send=lambda: os.killpg(proc.pid, signal.SIGINT),   # the child's group only
+                      stop=lambda: os.killpg(proc.pid, signal.SIGKILL))
     assert proc.returncode != 0, err[-2000:]         # make reports the interrupted recipe
     last = next(ln for ln in err.splitlines() if ln.startswith("posenet-euler demo: Stopped"))
     assert re.match(r"posenet-euler demo: Stopped at iteration \d of 6; snapshot \S+; resume with: "

@@ -12,7 +12,7 @@ import time
 
 from posenet_euler.data.fixtures import make_7scenes
 
-from reliability_utils import ENV, cli_cases, error_line
+from reliability_utils import ENV, cli_cases, error_line, signal_when
 from tree_hash import tree_hashes
 
 
@@ -29,20 +29,7 @@ def test_beta_persists_through_an_interrupted_run(tmp_path):
             "--workers", "1", "--tag", "cut", "--beta", "7777"]
     proc = subprocess.Popen(base + ["--no-eval"], env=ENV, stderr=subprocess.PIPE, text=True,
                             cwd=tmp_path)
-    lines = []
-    try:
-        deadline = time.monotonic() + 200
-        for line in proc.stderr:
-            lines.append(line)
-            if "] Iteration 0 (" in line:
-                proc.send_signal(signal.SIGINT)      # the child only
-                break
-            assert time.monotonic() < deadline, "".join(lines)
-        _, rest = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    err = "".join(lines) + rest
+    err = signal_when(proc, "] Iteration 0 (", within=200, wait=120)
     assert proc.returncode == 130, err[-2000:]
     m = re.search(r"resume with: (posenet-euler run .* --resume)", err)
     assert m, err[-2000:]

@@ -16,6 +16,7 @@ import pytest
 
 from posenet_euler import cli, get_solver
 from posenet_euler.caffe import read_solverstate
+from reliability_utils import signal_when
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -161,20 +162,7 @@ def test_sigint_leaves_a_loadable_snapshot(tmp_path, logbuf):
     proc = subprocess.Popen([sys.executable, "-m", "posenet_euler", "train", "--solver",
                              str(solver)], cwd=tmp_path, env=_env(), stderr=subprocess.PIPE,
                             text=True)
-    lines = []
-    try:
-        deadline = time.monotonic() + 90
-        for line in proc.stderr:
-            lines.append(line)
-            if "] Iteration 5 (" in line:
-                proc.send_signal(signal.SIGINT)
-                break
-            assert time.monotonic() < deadline, "".join(lines)
-        _, rest = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    out = "".join(lines) + rest
+    out = signal_when(proc, "] Iteration 5 (", within=90, wait=60)
     assert proc.returncode == 0, out
     assert "Optimization stopped early." in out
     m = re.search(r"Snapshotting solver state to binary proto file (sig_iter_(\d+)\.solverstate)",
