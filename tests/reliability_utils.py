@@ -10,6 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
 
@@ -82,3 +84,17 @@ def signal_when(proc, marker: str, *, within: float = 200, wait: float = 120, se
         if proc.poll() is None:
             (stop or proc.kill)()
     return "".join(lines) + rest
+
+
+@pytest.fixture
+def snap(tmp_path, golden_dir, monkeypatch, logbuf):
+    """A two-iteration snapshot of the golden sgd_step solver: (the case folder, its
+    solverstate)."""
+    from posenet_euler import get_solver
+    golden_solver(tmp_path, golden_dir)
+    monkeypatch.chdir(tmp_path)
+    s = get_solver(tmp_path / "sgd_step.solver.prototxt")
+    s.step(2)
+    path = s.snapshot()
+    s.release_prefix()
+    return tmp_path, path

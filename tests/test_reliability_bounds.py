@@ -20,7 +20,7 @@ from posenet_euler.image_size import header_size
 from posenet_euler.layers.python_layer import Blob, BlobError
 from posenet_euler.memory import LIMIT_ENV
 
-from reliability_utils import ENV, cli_cases, error_line, golden_solver
+from reliability_utils import ENV, cli_cases, error_line, golden_solver, snap  # noqa: F401 (fixture)
 from tree_hash import tree_hashes
 
 
@@ -132,17 +132,6 @@ def test_huge_images_and_sizes_are_refused_in_one_line(tmp_path):
     for r, words in zip(cli_cases(cases, tmp_path, timeout=120), want):
         assert words in error_line(r), (words, r)
     assert tree_hashes(tmp_path) == before
-
-
-@pytest.fixture
-def snap(tmp_path, golden_dir, monkeypatch, logbuf):
-    golden_solver(tmp_path, golden_dir)
-    monkeypatch.chdir(tmp_path)
-    s = get_solver(tmp_path / "sgd_step.solver.prototxt")
-    s.step(2)
-    path = s.snapshot()
-    s.release_prefix()
-    return tmp_path, path
 
 
 def test_resume_file_asking_for_10_12_batches_is_refused_at_once(snap):

@@ -16,18 +16,7 @@ from posenet_euler import get_solver
 from posenet_euler.caffe.io import array_to_blob, read_solverstate, write_solverstate
 from posenet_euler.errors import SolverError
 
-from reliability_utils import cli_cases, error_line, golden_solver
-
-
-@pytest.fixture
-def snap(tmp_path, golden_dir, monkeypatch, logbuf):
-    golden_solver(tmp_path, golden_dir)
-    monkeypatch.chdir(tmp_path)
-    s = get_solver(tmp_path / "sgd_step.solver.prototxt")
-    s.step(2)
-    path = s.snapshot()
-    s.release_prefix()
-    return tmp_path, path
+from reliability_utils import cli_cases, error_line, golden_solver, snap  # noqa: F401 (fixture)
 
 
 def _fresh(case):
