@@ -75,28 +75,29 @@ def power(g, layer, bottoms, tops):
     g.node("Pow", [base, _scalar(g, layer, "power", layer.power)], tops, layer.name)
 
 
+def _scaled(g, layer, op: str, x: str, tops, name: str, scale: float) -> None:
+    """``op(x)`` into ``tops``, times ``scale`` when it is not 1 (Exp's outer scale, Log's
+    1/ln(base))."""
+    if scale == 1.0:
+        g.node(op, [x], tops, layer.name)
+        return
+    y = g.tmp(layer, op.lower())
+    g.node(op, [x], [y], f"{layer.name}/{op.lower()}")
+    g.node("Mul", [y, _scalar(g, layer, name, scale)], tops, layer.name)
+
+
 @converts("Exp")
 def exp(g, layer, bottoms, tops):
     """ExpLayer: base ^ (shift + scale * x) = outer * e^(inner * x)."""
-    inner = _affine(g, layer, bottoms[0], layer.inner_scale, 0.0)
-    if layer.outer_scale == 1.0:
-        g.node("Exp", [inner], tops, layer.name)
-        return
-    e = g.tmp(layer, "exp")
-    g.node("Exp", [inner], [e], f"{layer.name}/exp")
-    g.node("Mul", [e, _scalar(g, layer, "outer", layer.outer_scale)], tops, layer.name)
+    _scaled(g, layer, "Exp", _affine(g, layer, bottoms[0], layer.inner_scale, 0.0), tops,
+            "outer", layer.outer_scale)
 
 
 @converts("Log")
 def log(g, layer, bottoms, tops):
     """LogLayer: log_base(shift + scale * x)."""
-    base = _affine(g, layer, bottoms[0], layer.scale, layer.shift)
-    if layer.base_scale == 1.0:
-        g.node("Log", [base], tops, layer.name)
-        return
-    ln = g.tmp(layer, "ln")
-    g.node("Log", [base], [ln], f"{layer.name}/ln")
-    g.node("Mul", [ln, _scalar(g, layer, "base", layer.base_scale)], tops, layer.name)
+    _scaled(g, layer, "Log", _affine(g, layer, bottoms[0], layer.scale, layer.shift), tops,
+            "base", layer.base_scale)
 
 
 @converts("Threshold")
