@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from posenet_euler.cli import main
 from posenet_euler.data import trainval
 from posenet_euler.data.scenes import read_7scenes
-from posenet_euler.paper import proxy, proxy_report
+from posenet_euler.paper.proxy import render as proxy
 from posenet_euler.paper.synth import scene_description
 
 HEADER = "Visual Landmark Dataset V1\nImageFile, Camera Position [X Y Z W P Q R]\n\n"
@@ -85,25 +85,6 @@ def test_proxy_scene_is_a_7scenes_folder_with_the_split_poses(tmp_path, tv):
     import cv2
     img = cv2.imread(str(f.image))
     assert img.shape == (64, 85, 3) and img.std() > 5
-
-
-def test_pattern_and_markdown_count_agreement():
-    assert proxy_report.pattern((0.3, 10.0), (0.5, 8.0)) == (True, True)
-    res = {}
-    for scene, e_ori in (("chess", 5.0), ("office", 20.0)):
-        q = {"median_position_m": 0.3, "median_orientation_deg": 10.0,
-             "mean_position_m": 0.4, "mean_orientation_deg": 12.0}
-        e = {"median_position_m": 0.5, "median_orientation_deg": e_ori,
-             "mean_position_m": 0.6, "mean_orientation_deg": e_ori}
-        res[scene] = {"quaternion": q, "euler": e,
-                      "render": {"frames": {"train": 10, "test": 5}, "every": 1},
-                      "context": {"mean_pose": {**q, "median_position_m": 1.0},
-                                  "test_gimbal_share": 0.1}}
-    text = proxy_report.markdown(res)
-    # paper: Chess Euler 5.80 < 8.12 (better) and Office 9.90 > 3.84 (worse); pos worse in both
-    assert "| Chess | 10 / 5 | 10.0 % | 0.32 m, 8.1° | 0.56 m, 5.8° |" in text
-    assert "| yes / yes | yes / yes |" in text and "| no / yes | no / yes |" in text
-    assert "'Euler better in orientation' in 2 of 2 scenes" in text
 
 
 def test_table1_proxy_command_on_a_tiny_split(tmp_path, tv, capsys, monkeypatch):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from posenet_euler.paper import proxy_stats as ps
+from posenet_euler.paper.proxy import stats as ps
 
 
 @pytest.mark.parametrize("df", [1, 2, 3, 5, 10, 30, 100])

@@ -8,8 +8,8 @@ import json
 import pytest
 
 from posenet_euler.errors import ConfigError, UsageError
-from posenet_euler.paper import proxy_study as st
-from posenet_euler.paper import proxy_study_report as rep
+from posenet_euler.paper.proxy import study as st
+from posenet_euler.paper.proxy import study_report as rep
 from posenet_euler.results import Provenance, read_results
 
 SETTINGS = {"family": "small", "every": 2, "iterations": 10, "beta": 500.0,
@@ -78,6 +78,40 @@ def test_run_study_writes_the_ledger_and_resume_skips_complete_cells(tmp_path):
     assert fake3.calls == [] and len(read_results(ledger)["records"]) == 8
 
 
+def test_a_second_study_on_one_ledger_is_refused_and_loses_nothing(tmp_path):
+    """table1-proxy and proxy-study write one ledger; a second writer would rewrite it from its
+    own records. The holder is another process (one process may re-enter its own lock)."""
+    import subprocess
+    import sys
+
+    from posenet_euler.errors import SolverError
+
+    ledger = tmp_path / "results.json"
+    stages = st.plan(scenes=("heads",), methods=("euler",), solvers=("adam",), seeds=(0,))
+    prov = Provenance(["posenet-euler", "proxy-study", "DIR"], SETTINGS)
+    st.run_study(stages, ledger=ledger, settings=SETTINGS, provenance=prov, trainer=Fake())
+    before = ledger.read_bytes()
+    code = ("import sys, time; from posenet_euler.solver import lock; "
+            f"lock.acquire_ledger({str(ledger)!r}); print('held', flush=True); time.sleep(60)")
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "held"
+        more = st.plan(scenes=("heads",), methods=("euler",), solvers=("adam",), seeds=(0, 1))
+        fake = Fake()
+        with pytest.raises(SolverError) as exc:
+            st.run_study(more, ledger=ledger, settings=SETTINGS, provenance=prov, trainer=fake)
+    finally:
+        p.kill()
+        p.wait()
+    msg = str(exc.value)
+    assert msg.startswith(f"ledger '{ledger}' is in use by process {p.pid} (")
+    assert "Two studies on one ledger would lose each other's cells" in msg
+    assert fake.calls == [] and ledger.read_bytes() == before
+    fake = Fake()          # the holder gone (SIGKILL): its lock is stale, the study runs
+    st.run_study(more, ledger=ledger, settings=SETTINGS, provenance=prov, trainer=fake)
+    assert fake.calls == ["heads/euler/adam/s1"] and not (tmp_path / "results.json.lock").exists()
+
+
 def test_a_ledger_of_other_settings_is_refused(tmp_path):
     ledger = tmp_path / "results.json"
     stages = st.plan(scenes=("heads",), methods=("euler",), solvers=("adam",), seeds=(0,))
@@ -143,7 +177,7 @@ def test_complete_cells_get_paired_differences(tmp_path):
 def test_adagrad_solver_and_seeded_data_order(tmp_path):
     from posenet_euler.caffe.io import read_net_param, read_solver_param
     from posenet_euler.paper.experiment import model_spec
-    from posenet_euler.paper.proxy_train import adagrad_solver, seed_data_order
+    from posenet_euler.paper.proxy.train import adagrad_solver, seed_data_order
 
     sp = read_solver_param(model_spec("posenet_euler_small").solver)
     adagrad_solver(sp)
@@ -177,7 +211,7 @@ def test_two_jobs_run_every_cell_once_and_resume(tmp_path):
 
 
 def test_forward_macs_closed_form_and_gpu_estimate(tmp_path):
-    from posenet_euler.paper.proxy_paper import forward_macs, gpu_estimate
+    from posenet_euler.paper.proxy.paper_nets import forward_macs, gpu_estimate
 
     p = tmp_path / "net.prototxt"
     p.write_text('layer { name: "in" type: "Input" top: "data" input_param { shape { dim: 1 '

@@ -1,6 +1,6 @@
 """``posenet-euler proxy-study DIR``: the Table 1 proxy as a study (seeds, two solvers, newer losses).
 
-Cells = scene x method x solver x seed (posenet_euler.paper.proxy_study): the synthetic room
+Cells = scene x method x solver x seed (posenet_euler.paper.proxy.study): the synthetic room
 rendered along each scene's real trajectories from PoseNet's split files in DIR, each cell a
 training of a small net (or, with --model paper, of the paper's GoogLeNet nets) evaluated on the
 scene's test frames. The ledger (--out, one record per cell) is resumed: complete cells are
@@ -36,7 +36,7 @@ def add_common(p, *, out: str, jobs: int = 1) -> None:
 
 
 def register(sub):
-    from ..paper.proxy_study import METHODS, SCENES, SOLVERS
+    from ..paper.proxy.study import METHODS, SCENES, SOLVERS
     p = sub.add_parser("proxy-study", help="the Table 1 proxy over seeds, AdaGrad and newer "
                                            "losses (resumable ledger)", description=__doc__)
     add_common(p, out="experiments/proxy_study/results.json")
@@ -70,11 +70,11 @@ def make_info(args, target: str) -> dict | None:
 
 
 def run(args) -> int:
-    from ..paper import proxy_study, proxy_study_report as report
+    from ..paper.proxy import study as proxy_study, study_report as report
 
     if args.report:
         if args.loss_curves:
-            from ..paper.proxy_train import loss_curves
+            from ..paper.proxy.train import loss_curves
             from ..results import read_results
             recs = [r for f in [args.out, *args.also] for r in read_results(f).get("records", [])]
             png = loss_curves(recs, args.loss_curves)
@@ -96,7 +96,7 @@ def run(args) -> int:
 def finish(out, render, ledger_written: bool = True) -> int:
     """Render the ledger's table (printed and written beside it) and the figure."""
     from ..files import atomic_write
-    from ..paper import proxy_study_report as report
+    from ..paper.proxy import study_report as report
     from ..results import read_results
 
     full = read_results(out)

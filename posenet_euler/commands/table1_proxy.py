@@ -25,7 +25,7 @@ def register(sub):
 
 
 def run(args) -> int:
-    from ..paper import proxy_study, proxy_study_report as report
+    from ..paper.proxy import study as proxy_study, study_report as report
 
     scenes = tuple(args.scenes.split(",")) if args.scenes else proxy_study.SCENES
     proxy_study.study(args.trainval, scenes=scenes, methods=("euler", "euler_yzx", "quaternion"),

@@ -19,6 +19,7 @@ import os
 import re
 import stat
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 from .. import log
@@ -41,17 +42,31 @@ def _holder(fd: int) -> dict:
         return {}
 
 
-def _refuse(path: Path, why: str, prefix: str) -> SolverError:
-    return SolverError(f"{path}: {why}; refusing to use it as the lock of snapshot prefix "
-                       f"'{prefix}' (nothing was written); move it away or give this run another "
-                       f"snapshot_prefix")
+@dataclass(frozen=True)
+class Purpose:
+    """What a lock guards, for its messages: the snapshot prefix of a training (:func:`acquire`)
+    or a study's ledger (:func:`acquire_ledger`)."""
+    what: str               # "snapshot prefix 'snaps/s'"
+    clash: str              # why two holders at once are refused
+    other: str              # what the refused run can do instead
 
 
-def _open_lock(path: Path, prefix: str) -> tuple[int, bool]:
+def _snapshot_purpose(prefix: str) -> Purpose:
+    return Purpose(f"snapshot prefix '{prefix}'",
+                   "Two runs on one prefix would overwrite each other's snapshots",
+                   "give this run another snapshot_prefix")
+
+
+def _refuse(path: Path, why: str, purpose: Purpose) -> SolverError:
+    return SolverError(f"{path}: {why}; refusing to use it as the lock of {purpose.what} "
+                       f"(nothing was written); move it away or {purpose.other}")
+
+
+def _open_lock(path: Path, purpose: Purpose) -> tuple[int, bool]:
     """(fd, created): a new lock file (O_EXCL) or an existing one of ours, never through a link."""
     flags = os.O_RDWR | os.O_NOFOLLOW | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0)
     if os.path.islink(path):
-        raise _refuse(path, f"is a symbolic link (to {os.readlink(path)})", prefix)
+        raise _refuse(path, f"is a symbolic link (to {os.readlink(path)})", purpose)
     try:
         return os.open(path, flags | os.O_CREAT | os.O_EXCL, 0o666), True
     except FileExistsError:
@@ -60,19 +75,19 @@ def _open_lock(path: Path, prefix: str) -> tuple[int, bool]:
         fd = os.open(path, flags)
     except OSError as exc:
         if os.path.islink(path):        # a link put there since the check above (ELOOP)
-            raise _refuse(path, "is a symbolic link", prefix) from None
+            raise _refuse(path, "is a symbolic link", purpose) from None
         if exc.errno in (errno.ENOENT,):
             return -1, False            # removed by its last holder meanwhile: try again
         if exc.errno == errno.EISDIR:
-            raise _refuse(path, "is a folder, not a lock file", prefix) from None
-        raise _refuse(path, f"cannot be opened ({exc.strerror})", prefix) from None
+            raise _refuse(path, "is a folder, not a lock file", purpose) from None
+        raise _refuse(path, f"cannot be opened ({exc.strerror})", purpose) from None
     st = os.fstat(fd)
     if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1 or st.st_uid != os.getuid():
         os.close(fd)
         why = ("is not a regular file" if not stat.S_ISREG(st.st_mode) else
                f"has {st.st_nlink} hard links (another file's name)" if st.st_nlink != 1 else
                "belongs to another user")
-        raise _refuse(path, why, prefix)
+        raise _refuse(path, why, purpose)
     return fd, False
 
 
@@ -98,7 +113,22 @@ def acquire(prefix: str) -> str | None:
     snapshot's own error says so).  Another live process holding it is a :class:`SolverError`
     naming that process.  The lock is created with O_EXCL and never opened through a symbolic
     link; an existing file is taken over only when it is a lock's (see :func:`_is_lock_text`)."""
-    path = lock_path(prefix)
+    key = _acquire(lock_path(prefix), _snapshot_purpose(prefix))
+    if key is not None and _HELD[key][1] == 1:
+        clean_killed_snapshots(prefix)
+    return key
+
+
+def acquire_ledger(ledger) -> str | None:
+    """The same lock for a study's ledger (``<ledger>.lock``): two studies writing one ledger
+    would each rewrite it from their own records and lose the other's cells. None when the
+    ledger's folder does not exist; :func:`release` gives it back."""
+    return _acquire(Path(f"{ledger}.lock"), Purpose(
+        f"ledger '{ledger}'", "Two studies on one ledger would lose each other's cells",
+        "give this run another --out"))
+
+
+def _acquire(path: Path, purpose: Purpose) -> str | None:
     if not path.parent.is_dir():
         return None
     key = os.path.join(os.path.realpath(path.parent), path.name)
@@ -107,7 +137,7 @@ def acquire(prefix: str) -> str | None:
         return key
     for _ in range(10):
         try:
-            fd, created = _open_lock(Path(key), prefix)
+            fd, created = _open_lock(Path(key), purpose)
         except SolverError as exc:
             raise SolverError(str(exc).replace(key, str(path), 1)) from None
         except OSError:
@@ -123,9 +153,8 @@ def acquire(prefix: str) -> str | None:
             name = describe_process(pid) if pid and pid_alive(pid) else (pid or "unknown")
             since = f", running since {who['started']}" if who.get("started") else ""
             raise SolverError(
-                f"snapshot prefix '{prefix}' is in use by process {name}{since}: it holds "
-                f"{path}. Two runs on one prefix would overwrite each other's snapshots; wait for "
-                f"it to finish or give this run another snapshot_prefix") from None
+                f"{purpose.what} is in use by process {name}{since}: it holds {path}. "
+                f"{purpose.clash}; wait for it to finish or {purpose.other}") from None
         # The file may have been removed (or replaced) between our open and our lock.
         try:
             st, mine = os.lstat(key), os.fstat(fd)
@@ -139,7 +168,7 @@ def acquire(prefix: str) -> str | None:
         return None
     if not created and not _is_lock_text(fd):
         os.close(fd)
-        raise _refuse(path, "exists and is not a posenet-euler lock file", prefix)
+        raise _refuse(path, "exists and is not a posenet-euler lock file", purpose)
     previous = _holder(fd)
     if previous.get("pid") and int(previous["pid"]) != os.getpid():
         log.info(f"{path}: taking over the stale lock of process {previous['pid']}, which is no "
@@ -149,7 +178,6 @@ def acquire(prefix: str) -> str | None:
     os.ftruncate(fd, 0)
     os.pwrite(fd, text.encode("utf-8"), 0)
     _HELD[key] = [fd, 1]
-    clean_killed_snapshots(prefix)
     return key
 
 
@@ -185,4 +213,4 @@ def clean_killed_snapshots(prefix: str) -> list[Path]:
     return removed
 
 
-__all__ = ["acquire", "release", "lock_path", "clean_killed_snapshots"]
+__all__ = ["acquire", "acquire_ledger", "release", "lock_path", "clean_killed_snapshots"]

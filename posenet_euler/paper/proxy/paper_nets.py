@@ -13,8 +13,8 @@ from __future__ import annotations
 def forward_macs(model) -> dict:
     """{"macs": per image, "by_type": {type: macs}} of the deploy or train_val net ``model``
     (a prototxt path; a train_val's Data layers become an Input of the crop)."""
-    from ..net import Net
-    from .eval_net import prepare_net_param
+    from ...net import Net
+    from ..eval_net import prepare_net_param
 
     net_param, _ = prepare_net_param(str(model))
     net = Net(net_param, phase="TEST")

@@ -3,9 +3,9 @@
 A *cell* is (scene, method, solver, seed); its record in the ledger (``results.json``, one record
 per cell: median and mean position and orientation errors, iterations, solver, seed, wall time,
 commit) says it is complete, so a re-run skips it (:func:`run_study`). The renders are fixed per
-scene (:func:`posenet_euler.paper.proxy.prepare_scene`); the seed is the solver's
+scene (:func:`posenet_euler.paper.proxy.render.prepare_scene`); the seed is the solver's
 ``random_seed``, which sets the initialisation, the crops and the data order (the TRAIN Data
-layer's ``rand_skip``: Caffe's seed-dependent start offset into the LMDB, :mod:`.proxy_train`).
+layer's ``rand_skip``: Caffe's seed-dependent start offset into the LMDB, :mod:`.train`).
 
 Methods (:data:`METHODS`): the paper's two losses (Euler ZYX, w1 = w2 = 1; PoseNet's quaternion
 loss, β 500), the Euler net with YZX labels on the scene most exposed to gimbal lock (Office), and
@@ -27,8 +27,9 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from .. import log
-from ..errors import ConfigError, UsageError
+from ... import log
+from ...errors import ConfigError, UsageError
+from ...solver.lock import acquire_ledger, release
 
 SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
 LOCK_SCENE = "office"           # the one scene with ZYX gimbal-lock exposure (15.5 % of test)
@@ -140,7 +141,7 @@ DEFINING = ("family", "every", "iterations", "beta", "render_size", "adagrad")
 
 def load_ledger(path) -> dict:
     """The ledger's records by cell key ({} when there is no file)."""
-    from ..results import read_results
+    from ...results import read_results
     path = Path(path)
     if not path.is_file():
         return {}
@@ -150,7 +151,7 @@ def load_ledger(path) -> dict:
 
 def check_settings(path, settings: dict) -> None:
     """A ledger made with other defining settings is refused (its cells are not this study's)."""
-    from ..results import read_results
+    from ...results import read_results
     path = Path(path)
     if not path.is_file():
         return
@@ -183,17 +184,29 @@ def run_study(stages, *, ledger, settings: dict, provenance, trainer, prepare=No
     """Run every cell of ``stages`` without a record in ``ledger``, writing the ledger after each
     (atomically, so a stop loses at most the running cells); returns the final document.
 
-    ``trainer(cell) -> dict`` trains and evaluates one cell (:func:`.proxy_train.train_in_process`,
+    ``trainer(cell) -> dict`` trains and evaluates one cell (:func:`.train.train_in_process`,
     or a fake in tests); ``prepare(scene)`` renders the scene and builds its LMDBs before its first
     cell (None: nothing to prepare). ``jobs`` cells of a stage run at a time (threads, each
-    waiting on its trainer's process). ``stop_after``: at most that many cells this call."""
+    waiting on its trainer's process). ``stop_after``: at most that many cells this call. The
+    ledger is locked for the run (``<ledger>.lock``, :func:`posenet_euler.solver.lock.acquire_ledger`):
+    ``make table1-proxy`` and ``make proxy-study`` on one ledger at once is refused, not lost."""
+    check_settings(ledger, settings)
+    Path(ledger).parent.mkdir(parents=True, exist_ok=True)
+    held = acquire_ledger(ledger)       # one study per ledger: the second would drop cells
+    try:
+        return _run(stages, ledger, settings, provenance, trainer, prepare, default_cell_s,
+                    stop_after, jobs)
+    finally:
+        release(held)
+
+
+def _run(stages, ledger, settings, provenance, trainer, prepare, default_cell_s, stop_after,
+         jobs) -> dict:
     from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 
-    from ..results import write_results
+    from ...results import write_results
 
-    check_settings(ledger, settings)
-    records = load_ledger(ledger)
-    Path(ledger).parent.mkdir(parents=True, exist_ok=True)
+    records = load_ledger(ledger)       # read under the lock: what another study added counts
     all_cells = [c for _, cs in stages for c in cs]
     todo = [c for c in all_cells if c.key not in records]
     cell_s: dict[str, list[float]] = {}
@@ -257,7 +270,7 @@ def _document(records: dict, settings: dict) -> dict:
 
 
 def write_json(path, doc) -> None:
-    from ..files import atomic_write
+    from ...files import atomic_write
     atomic_write(path, json.dumps(doc, indent=1) + "\n")
 
 
@@ -274,9 +287,9 @@ def study(trainval, *, scenes=SCENES, methods=tuple(METHODS), solvers=SOLVERS, s
     ``seeds`` (:func:`plan`) into the ledger ``out`` (resuming it), each in its own process;
     then the table (``out``'s folder, ``table.md``) and the figure (``proxy_study.png``).
     ``study_seeds``: the seeds a complete cell has (the tables report fewer as missing)."""
-    from ..results import Provenance
-    from .proxy import SIZE, RENDER_SCALE, prepare_scene
-    from .proxy_train import train_in_process
+    from ...results import Provenance
+    from .render import SIZE, RENDER_SCALE, prepare_scene
+    from .train import train_in_process
 
     if family not in ("small", "paper"):
         raise UsageError(f"--model must be 'small' or 'paper', got '{family}'")

@@ -1,10 +1,10 @@
 """The proxy study's tables and figure, from its ledger (experiments/proxy_study/results.json).
 
 Per cell (scene x method x solver): the mean over seeds of the test median position and
-orientation errors with the 95 % Student-t interval (:func:`.proxy_stats.t_interval`). A cell
+orientation errors with the 95 % Student-t interval (:func:`.stats.t_interval`). A cell
 whose seeds are not all there is reported as such (``2 of 3 seeds: 1 missing``), never averaged.
 Per scene and solver, Euler − quaternion (and YZX − quaternion, and each newer loss − quaternion):
-the paired t-test over seeds (:func:`.proxy_stats.paired_t`; seed k of both methods shares its
+the paired t-test over seeds (:func:`.stats.paired_t`; seed k of both methods shares its
 initialisation and data order), *resolved* when p < 0.05. :func:`study_md` is the README block
 (``tools/docs.py``), :func:`table1_md` the 1-seed Adam subset ``make table1-proxy`` shows.
 """
@@ -12,8 +12,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .proxy_stats import paired_t, t_interval
-from .proxy_study import METHODS, SCENES, plan
+from .stats import paired_t, t_interval
+from .study import METHODS, SCENES, plan
 
 FIGS = ("median_position_m", "median_orientation_deg")
 PAPER_NAMES = {"chess": "Chess", "fire": "Fire", "heads": "Heads", "office": "Office",
@@ -153,7 +153,7 @@ def study_md(doc: dict) -> str:
 def table1_md(doc: dict) -> str:
     """``make table1-proxy``'s table: seed 0, Adam, the paper's two losses beside the paper's
     Table 1 medians, and Office's YZX labels, from the same ledger (a cell not yet run says so)."""
-    from .table1 import load_paper
+    from ..table1 import load_paper
 
     paper = {r.leaf.lower(): r for r in load_paper().rows}
     recs = {r["key"]: r for r in doc.get("records", [])}
@@ -187,7 +187,7 @@ def plot(doc: dict, out) -> Path | None:
     """Per scene, each method − quaternion difference of the median orientation and position
     (mean over seeds with its paired 95 % interval; complete cells only), one panel per figure
     and solver; None when no difference is complete."""
-    from ..plots import new_figure, save_figure
+    from ...plots import new_figure, save_figure
 
     gs = groups(doc)
     solvers = _solvers(doc)

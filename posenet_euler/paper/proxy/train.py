@@ -1,10 +1,10 @@
-"""One cell of the proxy study (:mod:`.proxy_study`): its run folder, solver, training, evaluation.
+"""One cell of the proxy study (:mod:`.study`): its run folder, solver, training, evaluation.
 
 :func:`train_cell` writes the run folder with :func:`posenet_euler.paper.experiment.prepare`
 (the scene's LMDB, β, the seed as the solver's ``random_seed``), then edits it for the cell:
 
 * the solver: ``adam`` is the model's shipped solver (the small nets' Adam, its multistep
-  schedule scaled to the iterations, :func:`.proxy.scale_schedule`); ``adagrad`` takes type,
+  schedule scaled to the iterations, :func:`.render.scale_schedule`); ``adagrad`` takes type,
   base_lr, lr policy and weight_decay from caffe_models/posenet_euler/solver.prototxt (PoseNet's
   AdaGrad: lr 1e-3 constant, weight_decay 0.5), or the override the study states
   (``adagrad_lr`` / ``adagrad_wd``);
@@ -23,7 +23,7 @@ from pathlib import Path
 
 from google.protobuf import text_format
 
-from ..errors import ConfigError
+from ...errors import ConfigError
 
 PAPER_SOLVER = "posenet_euler"          # the model folder whose solver.prototxt is the paper's
 
@@ -32,8 +32,8 @@ def adagrad_solver(sp, lr: float | None = None, wd: float | None = None):
     """Make SolverParameter ``sp`` the paper's AdaGrad (caffe_models/posenet_euler/
     solver.prototxt), keeping its net, iterations, tests and snapshots; ``lr`` / ``wd`` override
     base_lr / weight_decay."""
-    from ..caffe.io import read_solver_param
-    from .experiment import model_spec
+    from ...caffe.io import read_solver_param
+    from ..experiment import model_spec
 
     paper = read_solver_param(model_spec(PAPER_SOLVER).solver)
     for f in ("momentum", "momentum2", "stepvalue", "stepsize", "gamma", "delta", "type",
@@ -53,8 +53,8 @@ def adagrad_solver(sp, lr: float | None = None, wd: float | None = None):
 def seed_data_order(train_val, n_train: int) -> None:
     """Set ``rand_skip`` of the TRAIN Data layer(s) of ``train_val`` (a prototxt file) to
     ``n_train``."""
-    from ..caffe.io import read_net_param
-    from ..files import atomic_write
+    from ...caffe.io import read_net_param
+    from ...files import atomic_write
 
     net = read_net_param(train_val)
     hit = 0
@@ -68,15 +68,15 @@ def seed_data_order(train_val, n_train: int) -> None:
 
 
 def train_cell(cell, cfg: dict) -> dict:
-    """Train and evaluate ``cell`` (:class:`.proxy_study.Cell`) with the study's ``cfg`` (data,
+    """Train and evaluate ``cell`` (:class:`.study.Cell`) with the study's ``cfg`` (data,
     runs, iterations, family, adagrad_lr, adagrad_wd, threads); returns its record's figures."""
-    from .. import log
-    from ..caffe.io import read_solver_param
-    from ..data.lmdb_reader import LmdbReader
-    from ..files import atomic_write
-    from . import experiment
-    from .proxy import scale_schedule
-    from .proxy_study import METHODS, model_of, solver_overrides
+    from ... import log
+    from ...caffe.io import read_solver_param
+    from ...data.lmdb_reader import LmdbReader
+    from ...files import atomic_write
+    from .. import experiment
+    from .render import scale_schedule
+    from .study import METHODS, model_of, solver_overrides
 
     if cfg.get("threads"):
         import torch
@@ -133,7 +133,7 @@ def train_in_process(cell, cfg: dict) -> dict:
 def loss_curves(records: list[dict], out) -> Path | None:
     """A PNG of the training loss against iteration, from each record's ``train.log``, one line
     per record (labelled scene/method/solver/seed); None when no log is there."""
-    from ..plots import new_figure, parse_training_log, save_figure
+    from ...plots import new_figure, parse_training_log, save_figure
 
     curves = []
     for r in records:

@@ -33,13 +33,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .. import log
-from ..data import trainval
-from ..files import atomic_write
-from ..folders import check_replaceable, clean_stale_folders, is_ours, make_folder, replace_folder, temp_folder
+from ... import log
+from ...data import trainval
+from ...files import atomic_write
+from ...folders import check_replaceable, clean_stale_folders, is_ours, make_folder, replace_folder, temp_folder
 
 RENDER_KIND = "proxy-render"     # the kind in a render folder's marker (posenet_euler.folders)
-from .synth import render_frame, scene_description
+from ..synth import render_frame, scene_description
 
 HALL_SCALE = 4.0            # hall metres per real metre (see the module text)
 MARGIN_M = 0.3              # real metres kept from walls and boxes
@@ -165,7 +165,7 @@ def render_proxy_scene(scene: str, trainval_dir, out, every: int = 1, workers: i
         for split, name in (("train", "TrainSplit.txt"), ("test", "TestSplit.txt")):
             seqs = sorted({f.name.split("/")[0] for f in sc.frames[split]})
             (tmp / name).write_text("".join(f"sequence{int(s[4:])}\n" for s in seqs))
-        from ..data.progress import Progress
+        from ...data.progress import Progress
         log.info(f"proxy {scene}: rendering {len(tasks)} frames at {size[0]}x{size[1]} "
                  f"(1 in {every} of the split files, {workers} process(es))")
         prog = Progress(len(tasks), f"Rendering {scene}")
@@ -204,9 +204,9 @@ def prepare_scene(scene: str, trainval_dir, *, data, every: int = 1, workers: in
     LMDBs from the split files (``--labels posenet-trainval``): ``builds`` [(model, Euler
     sequence)], default both small nets (the Euler net's in each of ``euler_seqs``); an LMDB
     whose manifest exists is kept. Returns proxy.json."""
-    from ..data.lmdb_check import BUILD_KIND
-    from ..data.lmdb_writer import BuildOptions, build_scene
-    from . import experiment
+    from ...data.lmdb_check import BUILD_KIND
+    from ...data.lmdb_writer import BuildOptions, build_scene
+    from .. import experiment
 
     folder = Path(data) / "7scenes" / scene
     info_path = folder / "proxy.json"
@@ -240,7 +240,7 @@ def scale_schedule(solver_path, shipped_path) -> None:
     drop the rate at 1/2 and 3/4 of 2400 iterations; the second drop steadies the last tests)."""
     from google.protobuf import text_format
 
-    from ..caffe.io import read_solver_param
+    from ...caffe.io import read_solver_param
 
     sp, shipped = read_solver_param(solver_path), read_solver_param(shipped_path)
     if sp.lr_policy != "multistep" or sp.max_iter == shipped.max_iter:
