@@ -8,8 +8,10 @@ chosen where the command starts) on a synthetic LMDB made here:
 
 Each under three policies: ``default`` (the command's own choice, posenet_euler/threads.py),
 ``omp1`` (OMP_NUM_THREADS=1) and ``torch`` (POSENET_EULER_THREADS=torch: torch's defaults, as
-before issue 26), idle and beside two ``yes > /dev/null`` processes that this script starts and
-kills (each bounded by the run's timeout). The figure is the command's wall time; a policy's
+before issue 26), idle, beside two ``yes > /dev/null`` processes that this script starts and
+kills (each bounded by the run's timeout), and (small net) with the two arriving a quarter of the
+idle training time after the loop started (``late``: what the in-run Governor of
+posenet_euler/threads.py is for). The figure is the command's wall time; a policy's
 ``kept`` is idle seconds / loaded seconds (1.0: the load cost nothing; 0.5: its fair share of
 the cores), from the training loop's seconds in the command's log ("Starting Optimization" to
 "Optimization Done."; the wall time with start-up is recorded too). Runs of one workload go idle, loaded, idle, loaded ... so load drift hits all alike.
@@ -136,28 +138,47 @@ class Hogs:
         self.procs = []
 
 
-def train_once(solver: Path, iters: int, extra_env: dict, timeout: float) -> dict:
+def train_once(solver: Path, iters: int, extra_env: dict, timeout: float,
+               hogs_after: float | None = None, hogs: int = 2) -> dict:
+    """One ``posenet-euler train`` command; with ``hogs_after``, ``hogs`` busy processes start
+    that many seconds after its "Starting Optimization" line (load arriving mid-run) and stop
+    with it."""
     env = {k: v for k, v in os.environ.items()
-           if k not in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "KMP_BLOCKTIME",
+           if k not in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "KMP_BLOCKTIME", "GOMP_SPINCOUNT",
                         "POSENET_EULER_THREADS")}
     env.update(extra_env, PYTHONPATH=str(REPO))
     load0 = load_now()
     t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "posenet_euler", "train", "--solver",
+                             str(solver), "--iterations", str(iters), "--progress_seconds", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                            cwd=REPO, preexec_fn=_die_with_parent)
+    lines, late = [], None
     try:
-        out = subprocess.run([sys.executable, "-m", "posenet_euler", "train", "--solver",
-                              str(solver), "--iterations", str(iters), "--progress_seconds", "0"],
-                             capture_output=True, text=True, env=env, cwd=REPO, timeout=timeout,
-                             preexec_fn=_die_with_parent)
+        if hogs_after is not None:
+            for line in proc.stdout:                  # the training loop has started
+                lines.append(line)
+                if "Starting Optimization" in line or time.perf_counter() - t0 > timeout:
+                    break
+            time.sleep(hogs_after)
+            late = Hogs(hogs).__enter__()
+        rest, _ = proc.communicate(timeout=max(1.0, timeout - (time.perf_counter() - t0)))
     except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
         return {"status": f"timed out after {timeout:.0f} s", "load_start": load0}
+    finally:
+        if late is not None:
+            late.__exit__()
     wall = time.perf_counter() - t0
-    if out.returncode != 0:
-        return {"status": f"failed ({out.returncode})", "stderr_tail": out.stderr[-800:]}
-    text = out.stderr + out.stdout
+    text = "".join(lines) + rest
+    if proc.returncode != 0:
+        return {"status": f"failed ({proc.returncode})", "stderr_tail": text[-800:]}
     line = THREADS_LINE.search(text)
     return {"status": "ok", "wall_s": round(wall, 2), "train_s": solve_seconds(text),
             "load_start": load0, "load_end": load_now(),
-            "threads_line": line.group(0) if line else None}
+            "threads_line": line.group(0) if line else None,
+            "thread_changes": re.findall(r"Threads: \d+ intra-op now .*", text)}
 
 
 def _save(res: dict, path: str | None) -> None:
@@ -169,7 +190,8 @@ def _save(res: dict, path: str | None) -> None:
 
 def run(small_iters: int = 60, full_iters: int = 6, policies=("default", "omp1", "torch"),
         hogs: int = 2, timeout: float = 120.0, workloads=("small", "full"),
-        full_policies=("default", "omp1"), json_path: str | None = None) -> dict:
+        full_policies=("default", "omp1"), json_path: str | None = None,
+        late_after: float | None = 0.25) -> dict:
     """Every run in turn; the figures so far are rewritten to ``json_path`` after each pair, so a
     caller that stops this process early keeps them."""
     res = {"hogs": hogs, "hog_command": "yes > /dev/null", "cpus": os.cpu_count(),
@@ -188,11 +210,19 @@ def run(small_iters: int = 60, full_iters: int = 6, policies=("default", "omp1",
                 row = {"idle": idle, "loaded": loaded}
                 if idle.get("train_s") and loaded.get("train_s"):
                     row["kept"] = round(idle["train_s"] / loaded["train_s"], 3)
+                if wl == "small" and late_after is not None and idle.get("train_s"):
+                    # the busy processes arrive after a quarter of the idle training time
+                    after = round(idle["train_s"] * late_after, 1)
+                    row["late"] = {**train_once(solver, iters, POLICIES[pol], timeout, after,
+                                                hogs), "hogs_after_s": after}
+                    if row["late"].get("train_s"):
+                        row["kept_late"] = round(idle["train_s"] / row["late"]["train_s"], 3)
                 rows[pol] = row
                 res["workloads"][wl] = {"iterations": iters, "policies": rows, "label": LABELS[wl]}
                 _save(res, json_path)
                 print(f"[bench_load] {wl} {pol}: training idle {idle.get('train_s')} s, loaded "
-                      f"{loaded.get('train_s')} s, kept {row.get('kept')}", file=sys.stderr,
+                      f"{loaded.get('train_s')} s, kept {row.get('kept')}, late "
+                      f"{row.get('late', {}).get('train_s')} s", file=sys.stderr,
                       flush=True)
     return res
 

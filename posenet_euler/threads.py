@@ -35,6 +35,13 @@ from dataclasses import dataclass
 # nets (64x64 crops, batch 64) are 0.71 GFLOP forward; the GoogLeNet at batch 8, 25.6 GFLOP.
 SMALL_NET_GFLOP = 5.0
 ENV_THREADS = "POSENET_EULER_THREADS"
+# libgomp's spins before a waiting thread sleeps (about 0.1 ms; its default is 300,000, and PASSIVE
+# alone is 0). Measured on the small net, 150 iterations idle, median of 3-4 runs each:
+# PASSIVE 23.2 s, torch's defaults 19.5 s, PASSIVE + 10,000 spins 20.7 s; beside two busy
+# processes with 2 threads (load arriving after the start) 10,000 spins cost far less than
+# 100,000 (52 s PASSIVE, 75 s at 30,000, 88 s at 100,000), and the Governor drops to one
+# thread within PERIOD_S of such load.
+SPINCOUNT = 10_000
 
 
 @dataclass(frozen=True)
@@ -130,7 +137,9 @@ def choose(cores: int, load: float, env: dict, workload: str = "unknown",
         return ThreadPolicy(threads=cores, prefetch=cores, cores=cores, load=float(load),
                             wait_policy=(env.get("OMP_WAIT_POLICY") or "runtime default").upper(),
                             source="torch", workload=workload)
-    wait = env.get("OMP_WAIT_POLICY") or "PASSIVE"
+    wait = (env.get("OMP_WAIT_POLICY") or "PASSIVE").upper()
+    if env.get("GOMP_SPINCOUNT"):
+        wait += f" after {env['GOMP_SPINCOUNT']} spins (GOMP_SPINCOUNT)"
     try:    # ranks started on one machine share its cores (torchrun, --cpu-procs)
         local = max(1, int(env.get("LOCAL_WORLD_SIZE") or 1))
     except ValueError:
@@ -147,7 +156,7 @@ def choose(cores: int, load: float, env: dict, workload: str = "unknown",
     else:
         threads, source = cores, "default"
     return ThreadPolicy(threads=threads, prefetch=max(1, min(threads, cores)), cores=cores,
-                        load=float(load), wait_policy=wait.upper(), source=source,
+                        load=float(load), wait_policy=wait, source=source,
                         workload=workload)
 
 
@@ -158,6 +167,8 @@ def environment_defaults(env: dict) -> dict:
         return out
     if "OMP_WAIT_POLICY" not in env:
         out["OMP_WAIT_POLICY"] = "PASSIVE"
+        if "GOMP_SPINCOUNT" not in env:
+            out["GOMP_SPINCOUNT"] = str(SPINCOUNT)
     if "KMP_BLOCKTIME" not in env:
         out["KMP_BLOCKTIME"] = "0"
     return out
@@ -230,3 +241,81 @@ def configure_for_net(net, batch_scale: float = 1.0) -> ThreadPolicy | None:
     except Exception:  # noqa: BLE001 - a net we cannot count is "unknown": all cores
         fwd = None
     return configure(workload_of(fwd), _managed["flag"])
+
+
+def cpu_busy_seconds(stat_text: str | None = None) -> float | None:
+    """Seconds all cores have been busy since boot: /proc/stat's first line less idle and iowait."""
+    text = _read("/proc/stat") if stat_text is None else stat_text
+    try:
+        ticks = [int(v) for v in text.splitlines()[0].split()[1:]]
+        busy = sum(ticks[:8]) - ticks[3] - (ticks[4] if len(ticks) > 4 else 0)
+    except (AttributeError, IndexError, ValueError):
+        return None
+    return busy / os.sysconf("SC_CLK_TCK")
+
+
+def governed_threads(cores: int, others: float) -> int:
+    """The small-net rule of :func:`choose` on a measured ``others`` (cores other processes kept
+    busy): the free cores, rounded, at least one."""
+    return max(1, min(cores, math.floor(cores - others + 0.5)))
+
+
+class Governor:
+    """A training callback (``f(solver)`` after each iteration) for a small net whose threads the
+    policy chose: every ``period`` seconds, the cores other processes kept busy (all cores' busy
+    time from /proc/stat less this process's CPU time) decide the intra-op threads again, so load
+    that arrives after the start no longer meets two threads waking each other on a busy core,
+    and load that leaves gives the core back. Down at once, up after two readings agree; each
+    change is one log line. Reading costs ~20 µs every ``period``."""
+
+    PERIOD_S = 2.0
+
+    def __init__(self, policy: ThreadPolicy, period: float = PERIOD_S, set_threads=None,
+                 clock=time.monotonic, busy=cpu_busy_seconds, ours=None):
+        self.policy, self.period, self.clock, self.busy = policy, period, clock, busy
+        self.ours = ours or (lambda: sum(os.times()[:2]))
+        self.threads = policy.threads
+        self._set = set_threads
+        self._up = 0
+        self._mark = (clock(), busy(), self.ours())
+
+    def _apply(self, n: int, others: float, span: float) -> None:
+        if self._set is None:
+            import torch
+            self._set = torch.set_num_threads
+        self._set(n)
+        from . import log
+        log.info(f"Threads: {n} intra-op now (other processes kept {others:.1f} of "
+                 f"{self.policy.cores} cores busy over the last {span:.1f} s)")
+        self.threads = n
+
+    def __call__(self, solver=None) -> None:
+        now = self.clock()
+        t0, b0, o0 = self._mark
+        if now - t0 < self.period:
+            return
+        b1, o1 = self.busy(), self.ours()
+        self._mark = (now, b1, o1)
+        if b0 is None or b1 is None:
+            return
+        others = max(0.0, ((b1 - b0) - (o1 - o0)) / (now - t0))
+        want = governed_threads(self.policy.cores, others)
+        if want < self.threads:
+            self._up = 0
+            self._apply(want, others, now - t0)
+        elif want > self.threads:
+            self._up += 1
+            if self._up >= 2:
+                self._up = 0
+                self._apply(want, others, now - t0)
+        else:
+            self._up = 0
+
+
+def governor_for(policy: ThreadPolicy | None) -> Governor | None:
+    """A :class:`Governor` where the policy chose a small net's threads itself (not the user's
+    OMP_NUM_THREADS or --threads, not torch's defaults) on more than one core; else None."""
+    if policy is None or policy.source != "default" or policy.workload != "small" or \
+            policy.cores < 2:
+        return None
+    return Governor(policy)

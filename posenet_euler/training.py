@@ -238,7 +238,9 @@ def train(solver, *, weights=None, snapshot=None, gpu=None, cpu_procs=None, iter
         with SignalHandler(sigint_effect, sighup_effect) as handler:
             s = solver_class(param.type)(param, device=device, source=source, dist=group,
                                          fastpath=fast)
-            threads.configure_for_net(s.net)   # the command's threads, before any batch
+            governor = threads.governor_for(threads.configure_for_net(s.net))
+            if governor:                        # the command's threads, before any batch
+                s.callbacks.append(governor)
             s.set_action_function(handler.requested_action)
             s.progress_seconds = progress_seconds
             s.callbacks.append(Progress(progress_seconds, param.max_iter))

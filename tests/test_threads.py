@@ -66,14 +66,19 @@ def test_torch_opt_out_changes_nothing():
 
 
 def test_environment_defaults_keep_what_the_user_set():
-    assert environment_defaults({}) == {"OMP_WAIT_POLICY": "PASSIVE", "KMP_BLOCKTIME": "0"}
+    assert environment_defaults({}) == {"OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": "10000",
+                                        "KMP_BLOCKTIME": "0"}
     assert environment_defaults({"OMP_WAIT_POLICY": "ACTIVE", "KMP_BLOCKTIME": "200"}) == {}
+    assert environment_defaults({"GOMP_SPINCOUNT": "0"}) == {"OMP_WAIT_POLICY": "PASSIVE",
+                                                             "KMP_BLOCKTIME": "0"}
 
 
 def test_the_log_line_says_threads_cores_load_and_policy():
     assert choose(2, 0.3, {}, "large").line() == (
         "Threads: 2 intra-op (2 cores available, load 0.3; large net), 2 data prefetch, "
         "OMP wait policy PASSIVE")
+    assert choose(2, 0.3, {"GOMP_SPINCOUNT": "10000"}, "large").line().endswith(
+        "OMP wait policy PASSIVE after 10000 spins (GOMP_SPINCOUNT)")
     assert "OMP_NUM_THREADS" in choose(2, 0.3, {"OMP_NUM_THREADS": "1"}, "small").line()
 
 
@@ -106,13 +111,69 @@ def test_the_command_sets_the_wait_policy_before_torch_loads():
     import sys
 
     env = {k: v for k, v in os.environ.items()
-           if k not in ("OMP_WAIT_POLICY", "KMP_BLOCKTIME", threads.ENV_THREADS)}
-    code = ("import sys, os; import posenet_euler.cli; "
-            "print(os.environ['OMP_WAIT_POLICY'], os.environ['KMP_BLOCKTIME'])")
+           if k not in ("OMP_WAIT_POLICY", "KMP_BLOCKTIME", "GOMP_SPINCOUNT", threads.ENV_THREADS)}
+    code = ("import sys, os; import posenet_euler.cli; print(os.environ['OMP_WAIT_POLICY'], "
+            "os.environ['KMP_BLOCKTIME'], os.environ.get('GOMP_SPINCOUNT', '-'))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                          timeout=120)
-    assert out.stdout.split() == ["PASSIVE", "0"], out.stderr
+    assert out.stdout.split() == ["PASSIVE", "0", "10000"], out.stderr
     env["OMP_WAIT_POLICY"] = "ACTIVE"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                          timeout=120)
-    assert out.stdout.split() == ["ACTIVE", "0"], out.stderr
+    assert out.stdout.split() == ["ACTIVE", "0", "-"], out.stderr
+
+
+class _Clock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+def test_cpu_busy_seconds_reads_proc_stat_without_idle_and_iowait():
+    import os
+    hz = os.sysconf("SC_CLK_TCK")
+    text = "cpu  100 5 50 1000 40 3 2 0 0 0\ncpu0 1 2 3\n"
+    assert threads.cpu_busy_seconds(text) == pytest.approx((100 + 5 + 50 + 3 + 2) / hz)
+    assert threads.cpu_busy_seconds("garbage") is None
+    assert threads.cpu_busy_seconds() > 0          # this machine's
+
+
+def test_governor_follows_the_load_down_at_once_and_up_after_two_readings(logbuf):
+    """Two cores, a small net at 2 threads: two busy processes arrive (others keep ~1.9 cores
+    busy) -> 1 thread at the next reading; they leave -> 2 threads after two quiet readings."""
+    clock, busy, ours, applied = _Clock(), [0.0], [0.0], []
+    pol = choose(2, 0.0, {}, "small")
+    g = threads.Governor(pol, period=2.0, set_threads=applied.append, clock=clock,
+                         busy=lambda: busy[0], ours=lambda: ours[0])
+
+    def advance(seconds, others, mine):
+        clock.t += seconds
+        busy[0] += (others + mine) * seconds
+        ours[0] += mine * seconds
+        g()
+
+    advance(1.0, 1.9, 1.0)
+    assert applied == []                    # under a period: not read
+    advance(1.5, 1.9, 1.0)
+    assert applied == [1] and g.threads == 1
+    assert "Threads: 1 intra-op now (other processes kept 1.9 of 2 cores busy over the last " \
+           "2.5 s)" in logbuf.getvalue()
+    advance(2.0, 1.3, 0.7)
+    assert applied == [1]
+    advance(2.0, 0.0, 1.0)                  # quiet once: not yet
+    assert applied == [1]
+    advance(2.0, 0.0, 1.0)
+    assert applied == [1, 2] and g.threads == 2
+    advance(2.0, 0.4, 2.0)                  # a little noise keeps 2
+    assert applied == [1, 2]
+
+
+def test_governor_only_where_the_policy_chose_a_small_nets_threads():
+    assert threads.governor_for(choose(2, 0.0, {}, "small")) is not None
+    assert threads.governor_for(choose(2, 0.0, {}, "large")) is None
+    assert threads.governor_for(choose(2, 0.0, {"OMP_NUM_THREADS": "2"}, "small")) is None
+    assert threads.governor_for(choose(2, 0.0, {threads.ENV_THREADS: "torch"}, "small")) is None
+    assert threads.governor_for(choose(1, 0.0, {}, "small")) is None
+    assert threads.governor_for(None) is None
