@@ -1,7 +1,7 @@
 """``make bench``: every CPU performance figure of the project, into bench/results.json and a table.
 
 Each part runs in its own subprocess (own memory peak, own torch state, a timeout) within one
-overall budget (default 600 s); a part that does not fit is recorded as skipped, never guessed.
+overall budget (default 1500 s); a part that does not fit is recorded as skipped, never guessed.
 results.json is rewritten atomically after every part, so an interrupted run keeps what it measured.
 
 Parts, most important first: the GEMM peak of this machine on the same threads (bench_peak.py),
@@ -12,8 +12,8 @@ iteration ours vs hand-written with the equality check (bench_train.py); deploy 
 and GFLOP/s at batch 64 (``posenet-euler time``'s code); start-up costs;
 LMDB build memory; the data pipeline; the fast paths (bf16 only on a CPU with native bf16, or
 with ``--bf16``); torch.compile only with ``--compile``. Achieved GFLOP/s are divided by the peak
-of the same run (bench/report.py's summary).
-Caffe's figures are a reference measured elsewhere (bench/report.py): printed, never divided into.
+of the same run (bench/report/'s summary).
+Caffe's figures are a reference measured elsewhere (bench/report/): printed, never divided into.
 
 The machine is described (CPU model, cores, load average before and after each part, and the CPU
 share each part actually got): on a shared machine, throughput scales with that share.
@@ -163,7 +163,8 @@ def native_bf16(flags: list[str]) -> bool:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--budget", type=float, default=600.0, help="seconds for everything (600)")
+    p.add_argument("--budget", type=float, default=1500.0,
+                   help="seconds for everything (1500: every part fits on 2 idle cores, ~19 min)")
     p.add_argument("--batch", type=int, default=8, help="training-iteration batch (8)")
     p.add_argument("--batches", default="8,32,64", help="forward + backward batches (8,32,64)")
     p.add_argument("--iters", type=int, default=5, help="timed iterations per runner (5)")
@@ -233,7 +234,7 @@ def main(argv=None) -> int:
         with tempfile.TemporaryDirectory() as tmp:
             jf = Path(tmp) / "load.json"
             step("load", [str(HERE / "bench_load.py"), "--json", str(jf)]
-                 + (["--small-iters", "10", "--full-iters", "2"] if a.quick else []), 300, 150, jf)
+                 + (["--small-iters", "10", "--full-iters", "2"] if a.quick else []), 600, 150, jf)
     step("infer", [str(HERE / "bench_infer.py")] + (["--frames", "10", "--warmup", "2"]
                                                      if a.quick else []), 150, 200)
     # ONNX export per shipped deploy net: cost, onnxruntime vs Net difference, batch-1 latency.
@@ -243,7 +244,7 @@ def main(argv=None) -> int:
                     "--iterations", "1", "--audit"], 150, 170)
     step("startup", [str(HERE / "bench_startup.py"), "--batch", str(a.batch)], 120, 150)
     frames = "100,400" if a.quick else "1000,4000"
-    step("memory", [str(HERE / "bench_memory.py"), "--frames", frames], 120, 120)
+    step("memory", [str(HERE / "bench_memory.py"), "--frames", frames], 240, 120)
     data_script = HERE / "bench_data.py"
     if a.skip_data:
         res["data"] = {"status": "skipped (--skip-data)"}

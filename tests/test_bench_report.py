@@ -1,4 +1,4 @@
-"""bench/report.py: make bench's table prints Caffe only as a dated reference measured elsewhere,
+"""bench/report/: make bench's table prints Caffe only as a dated reference measured elsewhere,
 every ratio between two figures of the same run, and memory beside speed."""
 import re
 import sys
@@ -15,6 +15,13 @@ def report(monkeypatch):
     import report
     yield report
     sys.modules.pop("report", None)
+    sys.modules.pop("report.markdown", None)
+
+
+@pytest.fixture
+def report_md(report):
+    import report.markdown
+    return report.markdown
 
 
 def _results():
@@ -76,7 +83,8 @@ def _full_results():
             "default": {"idle": {"train_s": 5.0, "load_start": 0.1,
                                  "threads_line": "Threads: 2 intra-op (x)"},
                         "loaded": {"train_s": 10.0, "load_start": 2.1,
-                                   "threads_line": "Threads: 1 intra-op (y)"}, "kept": 0.5},
+                                   "threads_line": "Threads: 1 intra-op (y)"}, "kept": 0.5,
+                        "late": {"train_s": 8.0, "hogs_after_s": 1.2}, "kept_late": 0.63},
             "torch": {"idle": {"train_s": 5.0}, "loaded": {"status": "timed out after 120 s"}}}}}}
     return res
 
@@ -94,22 +102,25 @@ def test_limits_divide_achieved_rates_by_the_peak_of_the_same_run(report):
 
 def test_under_load_rows_and_the_target(report):
     out = report.under_load(_full_results())
-    assert out == {"under_load_small_default_kept": 0.5, "under_load_small_target_met": True}
+    assert out == {"under_load_small_default_kept": 0.5, "under_load_small_default_kept_late": 0.63,
+                   "under_load_small_target_met": True}
 
 
-def test_rendered_blocks_state_the_load_and_every_part(report):
+def test_rendered_blocks_state_the_load_and_every_part(report, report_md):
     res = _full_results()
-    text = report.readme_md(res)
+    text = report_md.readme_md(res)
     assert "1-minute load 0.2 at the start, 1.9 at the end" in text
     assert "commit abcdef0" in text
     assert "| 700 ms, 900 MiB | 5,000 ms, 3,000 MiB |" in text
     assert "103 (1.03)" in text                              # achieved GFLOP/s (of the peak)
     assert "fp32 100.0 GFLOP/s, bf16 20.0 GFLOP/s" in text
-    assert "| small net, 60 iterations, default policy | 5.00 | 10.00 | 0.50 | 0.1 / 2.1 |" in text
+    assert ("| small net, 60 iterations, default policy | 5.00 | 10.00 | 0.50 | 8.00 (after 1.2 s), "
+            "0.63 | 0.1 / 2.1 |") in text
+    assert "| 5.00 | timed out after 120 s | — | — |" in text
     assert "timed out after 120 s" in text                 # a run that did not finish says so
     assert "`Threads: 1 intra-op (y)`" in text
     assert "Data pipeline: not run." in text
-    full = report.benchmarks_md(res)
+    full = report_md.benchmarks_md(res)
     assert full.startswith(text) and "Per layer type: not run." in full
     # the make bench table carries the same rows
     assert "kept" in report.table(res)
