@@ -55,3 +55,14 @@ def test_paired_t_against_scipy_and_edge_cases():
     assert ps.paired_t([2.0], [1.0])["resolved"] is False
     with pytest.raises(ValueError):
         ps.paired_t([1.0, 2.0], [1.0])
+
+
+@pytest.mark.parametrize("pos,neg", [(7, 0), (6, 1), (5, 2), (3, 3), (1, 0), (0, 4)])
+def test_sign_test_against_scipy_binomtest(pos, neg):
+    from scipy.stats import binomtest
+
+    t = ps.sign_test([1.0] * pos + [-2.0] * neg + [0.0])      # a zero difference is dropped
+    assert (t["n"], t["positive"], t["negative"]) == (pos + neg, pos, neg)
+    assert t["p"] == pytest.approx(binomtest(pos, pos + neg, 0.5).pvalue, rel=1e-12)
+    assert ps.sign_test([7 for _ in range(7)])["p"] == pytest.approx(2 / 128)
+    assert ps.sign_test([])["p"] == 1.0

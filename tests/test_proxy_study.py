@@ -174,6 +174,30 @@ def test_complete_cells_get_paired_differences(tmp_path):
     assert "| Office | Euler ZYX | adam (lr 0.002, wd 0.0001) | 2 | 10 | 0.72 m | 6.4° |" in rows
 
 
+def test_answers_count_scenes_with_a_sign_test_and_the_resolved_ones(tmp_path):
+    """Office at 3 seeds, Heads and Chess at seed 0 only: the counts use the seeds both cells
+    have (stated per scene), the paired tests only where 3 seeds are complete."""
+    ledger = tmp_path / "results.json"
+    fake = Fake()
+    for scenes, seeds in ((("office",), (0, 1, 2)), (("heads", "chess"), (0,))):
+        stages = st.plan(scenes=scenes, methods=("euler", "quaternion"), solvers=("adam",),
+                         seeds=seeds)
+        st.run_study(stages, ledger=ledger, settings=SETTINGS,
+                     provenance=Provenance([], SETTINGS), trainer=fake)
+    doc = read_results(ledger)
+    rows = rep.scene_differences(rep.groups(doc), "euler", "adam")
+    assert [(r["scene"], r["seeds"]) for r in rows] == [("chess", [0]), ("heads", [0]),
+                                                         ("office", [0, 1, 2])]
+    assert rows[2]["mean"]["median_orientation_deg"] == pytest.approx(-0.9)
+    assert rows[0]["paired"] is None and rows[2]["paired"] is not None
+    md = rep.answers_md(doc)
+    assert ("| adam | Euler ZYX − quaternion | 3 (seed 0 in 2 scenes; seeds 0, 1, 2 in 1 scene) "
+            "| 3/3 (sign test p = 0.250; resolved in 1 of 1 with 3 seeds) | 3/3 (sign test p = "
+            "0.250; resolved in 1 of 1 with 3 seeds) |") in md
+    empty = _doc(tmp_path / "e", {"quaternion": (0,)}) if (tmp_path / "e").mkdir() is None else 0
+    assert rep.answers_md(empty) == "No method has a record beside the quaternion net's yet.\n"
+
+
 def test_adagrad_solver_and_seeded_data_order(tmp_path):
     from posenet_euler.caffe.io import read_net_param, read_solver_param
     from posenet_euler.paper.experiment import model_spec

@@ -66,7 +66,12 @@ def register(sub):
 
 
 def make_info(args, target: str) -> dict | None:
-    return {"target": args.make, "vars": {"TRAINVAL": args.trainval}} if args.make else None
+    """How make ran this command (its command-line variables, so ``make -n`` with them gives the
+    same command back: tools/docs.py), or None outside make."""
+    if not args.make:
+        return None
+    from ..results import make_invocation
+    return make_invocation(args.make) or {"target": args.make, "vars": {"TRAINVAL": args.trainval}}
 
 
 def run(args) -> int:

@@ -127,3 +127,16 @@ def paired_t(a, b, alpha: float = ALPHA) -> dict:
         p = 2.0 * (1.0 - t_cdf(abs(t), n - 1))
     return {"n": n, "mean_diff": m, "lo": iv["lo"], "hi": iv["hi"], "t": t, "p": p,
             "resolved": bool(p < alpha)}
+
+
+def sign_test(diffs) -> dict:
+    """The two-sided sign test of "a - b is as often positive as negative" over ``diffs`` (one
+    per scene: scenes as the units): {"n" (non-zero diffs), "positive", "negative", "p"}, p =
+    min(1, 2 P(X <= min(pos, neg))) for X ~ Binomial(n, 1/2). Seven of seven alike: p = 0.0156."""
+    pos = sum(1 for d in diffs if d > 0)
+    neg = sum(1 for d in diffs if d < 0)
+    n = pos + neg
+    if n == 0:
+        return {"n": 0, "positive": 0, "negative": 0, "p": 1.0}
+    tail = sum(math.comb(n, k) for k in range(min(pos, neg) + 1)) / 2.0 ** n
+    return {"n": n, "positive": pos, "negative": neg, "p": min(1.0, 2.0 * tail)}

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .stats import paired_t, t_interval
+from .stats import paired_t, sign_test, t_interval
 from .study import METHODS, SCENES, plan
 
 FIGS = ("median_position_m", "median_orientation_deg")
@@ -147,6 +147,62 @@ def study_md(doc: dict) -> str:
             lines.append(f"{name} — | {why} |")
         else:
             lines.append(f"{name} {_diff(d[FIGS[0]], ' m', 3)} | {_diff(d[FIGS[1]], '°', 2)} |")
+    return "\n".join(lines) + "\n"
+
+
+def scene_differences(gs: dict, method: str, solver: str) -> list[dict]:
+    """Per scene where both ``method`` and the quaternion net have records under ``solver``: the
+    seeds both have, the mean over them of method − quaternion per figure, and the paired test
+    where both cells are complete (else None)."""
+    out = []
+    for scene in SCENES:
+        a, q = gs.get((scene, method, solver)), gs.get((scene, "quaternion", solver))
+        if not a or not q:
+            continue
+        seeds = sorted(set(a["records"]) & set(q["records"]))
+        if not seeds:
+            continue
+        mean = {f: sum(a["records"][s][f] - q["records"][s][f] for s in seeds) / len(seeds)
+                for f in FIGS}
+        out.append({"scene": scene, "seeds": seeds, "mean": mean, "paired": difference(a, q)})
+    return out
+
+
+def _seed_text(rows) -> str:
+    sets: dict = {}
+    for r in rows:
+        sets.setdefault(tuple(r["seeds"]), []).append(r["scene"])
+    return "; ".join(f"seed{'s' if len(k) > 1 else ''} {', '.join(map(str, k))} in "
+                     f"{len(v)} scene{'s' if len(v) > 1 else ''}" for k, v in sets.items())
+
+
+def answers_md(doc: dict) -> str:
+    """The study's two questions as counts over scenes, from the ledger: per solver and method,
+    in how many scenes the method is worse than the quaternion net in position and better in
+    orientation (mean over the seeds both cells have), the sign test over scenes (scenes as
+    the units; :func:`.stats.sign_test`), and how many scenes' paired tests over 3 seeds
+    resolve it."""
+    gs = groups(doc)
+    lines = ["| solver | method − quaternion | scenes (seeds) | worse in position | "
+             "better in orientation |", "|---|---|---|---|---|"]
+    for solver in _solvers(doc):
+        for method in (m for m in METHODS if m != "quaternion"):
+            rows = scene_differences(gs, method, solver)
+            if not rows:
+                continue
+            cells = []
+            for f, sign, what in ((FIGS[0], 1, "position"), (FIGS[1], -1, "orientation")):
+                t = sign_test([sign * r["mean"][f] for r in rows])
+                tested = [r for r in rows if r["paired"]]
+                res = sum(1 for r in tested if r["paired"][f]["resolved"]
+                          and sign * r["paired"][f]["mean_diff"] > 0)
+                cells.append(f"{t['positive']}/{len(rows)} (sign test p = {t['p']:.3f}"
+                             + (f"; resolved in {res} of {len(tested)} with 3 seeds)" if tested
+                                else "; no scene with 3 seeds)"))
+            lines.append(f"| {solver} | {METHODS[method].label} − quaternion | {len(rows)} "
+                         f"({_seed_text(rows)}) | {cells[0]} | {cells[1]} |")
+    if len(lines) == 2:
+        return "No method has a record beside the quaternion net's yet.\n"
     return "\n".join(lines) + "\n"
 
 
