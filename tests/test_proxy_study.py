@@ -34,8 +34,8 @@ class Fake:
 def test_plan_puts_office_first_and_seed_0_of_every_cell_first():
     stages = st.plan()
     names = [n for n, _ in stages]
-    assert names == ["office, adam", "other scenes, adam", "all scenes, adagrad",
-                     "newer losses, adam", "newer losses, adagrad"]
+    assert names == ["office, adam", "other scenes, adam", "all scenes, adagrad-lr0.01",
+                     "newer losses, adam", "newer losses, adagrad-lr0.01"]
     office = [c.key for c in stages[0][1]]
     assert office[:3] == ["office/euler/adam/s0", "office/euler_yzx/adam/s0",
                           "office/quaternion/adam/s0"] and len(office) == 9

@@ -44,8 +44,9 @@ def register(sub):
     p.add_argument("--methods", default=",".join(METHODS),
                    help=f"comma-separated methods (default all: {', '.join(METHODS)})")
     p.add_argument("--solvers", default=None,
-                   help=f"comma-separated solvers ({', '.join(SOLVERS)}; default: both for the "
-                        f"small nets, adagrad for --model paper)")
+                   help=f"comma-separated solvers (default: {','.join(SOLVERS)} for the small "
+                        f"nets, adagrad as shipped for --model paper; adagrad-lrX[-wdY] is AdaGrad "
+                        f"at another base_lr / weight_decay)")
     p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds")
     p.add_argument("--model", default="small", choices=("small", "paper"),
                    help="small: the CPU nets of caffe_models/*_small; paper: the GoogLeNet nets "

@@ -11,7 +11,8 @@ Methods (:data:`METHODS`): the paper's two losses (Euler ZYX, w1 = w2 = 1; PoseN
 loss, β 500), the Euler net with YZX labels on the scene most exposed to gimbal lock (Office), and
 the losses after the paper: learned loss weighting (Kendall & Cipolla 2017) on both and the 6-D
 rotation representation (Zhou et al. 2019). Solvers (:data:`SOLVERS`): the small nets' own Adam
-and the paper's family, AdaGrad as caffe_models/posenet_euler/solver.prototxt ships it.
+and the paper's family, AdaGrad as caffe_models/posenet_euler/solver.prototxt ships it but at
+lr 1e-2 (the shipped lr 1e-3 does not train the small nets in 1500 iterations; see SOLVERS).
 ``family="paper"`` runs the same cells with the paper's GoogLeNet nets (their own AdaGrad).
 
 Order (:func:`plan`): the most important answers first. Stage 1 is Office with ZYX, YZX and the
@@ -60,7 +61,13 @@ METHODS = {m.key: m for m in (
            newer=True),
     Method("rot6d", "6-D (Gram–Schmidt)", "posenet_6d_small", None, newer=True),
 )}
-SOLVERS = ("adam", "adagrad")
+# The small nets' own Adam, and AdaGrad at the nearest setting that trains them at the study's
+# 1500 iterations: AdaGrad as the paper ships it (lr 1e-3, weight_decay 0.5) leaves Office's
+# position at 2.96 m (Euler) and 1.76 m (quaternion) against Adam's 1.11 and 0.56 m; of lr 1e-3,
+# 1e-2, 3e-2 (weight_decay 0.5) and 1e-2 with weight_decay 1e-4 (Office, seed 0; ledgers in
+# experiments/proxy_study/adagrad_probe*), lr 1e-2 with the shipped weight_decay has the lowest
+# position error of both nets (2.18 m, 0.89 m). "adagrad" (as shipped) stays a named solver.
+SOLVERS = ("adam", "adagrad-lr0.01")
 PAPER_METHODS = ("euler", "euler_yzx", "quaternion")
 
 
