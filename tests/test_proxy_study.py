@@ -174,6 +174,17 @@ def test_complete_cells_get_paired_differences(tmp_path):
     assert "| Office | Euler ZYX | adam (lr 0.002, wd 0.0001) | 2 | 10 | 0.72 m | 6.4° |" in rows
 
 
+def test_office_zyx_against_yzx_is_tested_directly(tmp_path):
+    doc = _doc(tmp_path, {"euler": (0, 1, 2), "euler_yzx": (0, 1, 2), "quaternion": (0, 1)})
+    md = rep.study_md(doc)
+    assert ("| Office | adam | Euler ZYX − Euler YZX | +0.000 m [+0.000, +0.000], p = 1.000, not "
+            "resolved | +0.00° [+0.00, +0.00], p = 1.000, not resolved |") in md
+    doc = _doc(tmp_path / "b", {"euler": (0, 1), "euler_yzx": (0, 1, 2)}) \
+        if (tmp_path / "b").mkdir() is None else None
+    assert "| Office | adam | Euler ZYX − Euler YZX | — | 2 of 3 seeds (seed 2 missing) |" in \
+        rep.study_md(doc)
+
+
 def test_answers_count_scenes_with_a_sign_test_and_the_resolved_ones(tmp_path):
     """Office at 3 seeds, Heads and Chess at seed 0 only: the counts use the seeds both cells
     have (stated per scene), the paired tests only where 3 seeds are complete."""

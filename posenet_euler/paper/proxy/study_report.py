@@ -13,7 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .stats import paired_t, sign_test, t_interval
-from .study import METHODS, SCENES, plan
+from .study import LOCK_SCENE, METHODS, SCENES, plan
 
 FIGS = ("median_position_m", "median_orientation_deg")
 PAPER_NAMES = {"chess": "Chess", "fire": "Fire", "heads": "Heads", "office": "Office",
@@ -92,6 +92,22 @@ def _solvers(doc) -> list[str]:
     return out + sorted({r["solver"] for r in doc.get("records", [])} - set(out))
 
 
+def _cost(doc: dict) -> str:
+    """", a cell's wall time median X s (a–b) over the last run's cells (N at a time)": what the
+    ledger's records measured, for the cells of the command that wrote it last."""
+    meta = doc["meta"]
+    jobs = meta["settings"].get("jobs") or 1
+    walls = sorted(r["wall_s"] for r in doc.get("records", []) if r.get("wall_s"))
+    if not walls:
+        return ""
+    mid = walls[len(walls) // 2] if len(walls) % 2 else (walls[len(walls) // 2 - 1]
+                                                          + walls[len(walls) // 2]) / 2
+    return (f"; a cell's wall time (training and evaluation, one thread) median {mid:.0f} s, "
+            f"{walls[0]:.0f}–{walls[-1]:.0f} s over the {len(walls)} records, at the load of "
+            f"the runs that made them (the last ran {jobs} at a time, load "
+            f"{(meta.get('load') or {}).get('start')} → {(meta.get('load') or {}).get('end')})")
+
+
 def study_md(doc: dict) -> str:
     """The README block: per solver, every cell's mean median errors over seeds with 95 %
     t-intervals (or what is missing), then every method − quaternion difference, paired."""
@@ -100,9 +116,9 @@ def study_md(doc: dict) -> str:
     lines = [f"Settings: {st.get('iterations')} iterations a cell, 1 frame in {st.get('every')} "
              f"of PoseNet's split files, {st.get('study_seeds', 3)} seeds a cell, "
              f"family `{st.get('family')}`; {len(doc.get('records', []))} of "
-             f"{len(expected_cells(st))} cells complete. Mean over seeds of the test medians "
-             f"[95 % Student-t interval]; a cell with a seed missing is shown as missing, not "
-             f"averaged.", ""]
+             f"{len(expected_cells(st))} cells complete{_cost(doc)}. Mean over seeds of the "
+             f"test medians [95 % Student-t interval]; a cell with a seed missing is shown as "
+             f"missing, not averaged.", ""]
     for solver in _solvers(doc):
         lines += [f"Solver `{solver}`:", "", "| scene | method | median position | "
                   "median orientation | seeds |", "|---|---|---|---|---|"]
@@ -147,6 +163,15 @@ def study_md(doc: dict) -> str:
             lines.append(f"{name} — | {why} |")
         else:
             lines.append(f"{name} {_diff(d[FIGS[0]], ' m', 3)} | {_diff(d[FIGS[1]], '°', 2)} |")
+    # Office's gimbal-lock finding directly: the same net and renders, ZYX against YZX labels
+    for solver in _solvers(doc):
+        z, y = gs.get((LOCK_SCENE, "euler", solver)), gs.get((LOCK_SCENE, "euler_yzx", solver))
+        if not z or not y or not (z["records"] and y["records"]):
+            continue
+        d = difference(z, y)
+        name = f"| {PAPER_NAMES[LOCK_SCENE]} | {solver} | Euler ZYX − Euler YZX |"
+        lines.append(f"{name} {_diff(d[FIGS[0]], ' m', 3)} | {_diff(d[FIGS[1]], '°', 2)} |"
+                     if d else f"{name} — | {missing_text(z if cell_stats(z) is None else y)} |")
     return "\n".join(lines) + "\n"
 
 
