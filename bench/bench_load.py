@@ -6,9 +6,10 @@ chosen where the command starts) on a synthetic LMDB made here:
 * ``small``: ``posenet_euler_small`` (64x64 crops, batch 64) on an 85x64 LMDB;
 * ``full``: the full PoseNet-Euler GoogLeNet at batch 8 (224 crops) on a 455x256 LMDB.
 
-Each under three policies: ``default`` (the command's own choice, posenet_euler/threads.py),
-``omp1`` (OMP_NUM_THREADS=1) and ``torch`` (POSENET_EULER_THREADS=torch: torch's defaults, as
-before issue 26), idle, beside two ``yes > /dev/null`` processes that this script starts and
+Each under four policies: ``default`` (the command's own choice, posenet_euler/threads.py and
+posenet_euler/allocator.py), ``omp1`` (OMP_NUM_THREADS=1), ``torch`` (POSENET_EULER_THREADS=torch:
+torch's thread defaults, as before issue 26) and ``glibc`` (the default threads with glibc's own
+malloc, POSENET_EULER_MALLOC=system: what the allocator setting is worth), idle, beside two ``yes > /dev/null`` processes that this script starts and
 kills (each bounded by the run's timeout), and (small net) with the two arriving a quarter of the
 idle training time after the loop started (``late``: what the in-run Governor of
 posenet_euler/threads.py is for). The figure is the command's wall time; a policy's
@@ -16,7 +17,7 @@ posenet_euler/threads.py is for). The figure is the command's wall time; a polic
 the cores), from the training loop's seconds in the command's log ("Starting Optimization" to
 "Optimization Done."; the wall time with start-up is recorded too). Runs of one workload go idle, loaded, idle, loaded ... so load drift hits all alike.
 
-The full net runs ``default`` and ``omp1`` only (``torch`` beside the hogs costs minutes).
+The full net runs ``default``, ``omp1`` and ``glibc`` only (``torch`` beside the hogs costs minutes).
 
 ``python bench/bench_load.py [--small-iters 60] [--full-iters 6] [--policies default,omp1,torch]``
 prints one JSON object.
@@ -37,10 +38,13 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(REPO))
 
+from posenet_euler.allocator import SETTINGS  # noqa: E402
 from posenet_euler.results import load_now  # noqa: E402
 
 POLICIES = {"default": {}, "omp1": {"OMP_NUM_THREADS": "1"},
-            "torch": {"POSENET_EULER_THREADS": "torch"}}
+            "torch": {"POSENET_EULER_THREADS": "torch"},
+            # the default thread policy with glibc's own malloc (posenet_euler/allocator.py)
+            "glibc": {"POSENET_EULER_MALLOC": "system"}}
 LABELS = {"small": "posenet_euler_small, batch 64, 64x64 crops",
           "full": "full PoseNet-Euler GoogLeNet, batch 8, 224 crops"}
 THREADS_LINE = re.compile(r"Threads: .*")
@@ -145,7 +149,7 @@ def train_once(solver: Path, iters: int, extra_env: dict, timeout: float,
     with it."""
     env = {k: v for k, v in os.environ.items()
            if k not in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "KMP_BLOCKTIME", "GOMP_SPINCOUNT",
-                        "POSENET_EULER_THREADS")}
+                        "POSENET_EULER_THREADS", "POSENET_EULER_MALLOC", *SETTINGS)}
     env.update(extra_env, PYTHONPATH=str(REPO))
     load0 = load_now()
     t0 = time.perf_counter()
@@ -188,9 +192,9 @@ def _save(res: dict, path: str | None) -> None:
         os.replace(tmp, path)
 
 
-def run(small_iters: int = 60, full_iters: int = 6, policies=("default", "omp1", "torch"),
+def run(small_iters: int = 60, full_iters: int = 6, policies=("default", "omp1", "torch", "glibc"),
         hogs: int = 2, timeout: float = 120.0, workloads=("small", "full"),
-        full_policies=("default", "omp1"), json_path: str | None = None,
+        full_policies=("default", "omp1", "glibc"), json_path: str | None = None,
         late_after: float | None = 0.25) -> dict:
     """Every run in turn; the figures so far are rewritten to ``json_path`` after each pair, so a
     caller that stops this process early keeps them."""
@@ -231,7 +235,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--small-iters", type=int, default=60)
     p.add_argument("--full-iters", type=int, default=6)
-    p.add_argument("--policies", default="default,omp1,torch")
+    p.add_argument("--policies", default="default,omp1,torch,glibc")
     p.add_argument("--workloads", default="small,full")
     p.add_argument("--hogs", type=int, default=2)
     p.add_argument("--timeout", type=float, default=120.0, help="seconds per training command")

@@ -205,8 +205,10 @@ def configure(workload: str = "unknown", flag: int | None = None, log_line: bool
         torch.set_num_threads(policy.threads)
     _current = policy
     if log_line:
-        from . import log
+        from . import allocator, log
         log.info(policy.line())
+        if allocator.line():
+            log.info(allocator.line())
     return policy
 
 

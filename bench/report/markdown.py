@@ -18,8 +18,9 @@ def _provenance(res: dict) -> str:
             f"{meta.get('wall_s')} s): {m.get('cpu_model')}, {m.get('logical_cpus')} logical CPUs "
             f"({', '.join(m.get('cpu_flags') or []) or 'no AVX-512'}), torch {m.get('torch')} "
             f"({m.get('torch_threads')} threads); 1-minute load {load.get('start')} at the start, "
-            f"{load.get('end')} at the end (each part's own load is in bench/results.json). "
-            "Every ratio is between two figures of this run."
+            f"{load.get('end')} at the end (each part's own load is in bench/results.json)."
+            + (f" {res['allocator']}." if res.get("allocator") else "")
+            + " Every ratio is between two figures of this run."
             + (f" **Warning:** {res['warning']}." if res.get("warning") else ""))
 
 
@@ -80,7 +81,8 @@ def _load_md(res: dict) -> list[str]:
     if not ld.get("workloads"):
         return [f"Training beside busy processes: {ld.get('status', 'not run')}."]
     names = {"default": "default policy", "omp1": "OMP_NUM_THREADS=1",
-             "torch": "torch's defaults (before issue 26)"}
+             "torch": "torch's defaults (before issue 26)",
+             "glibc": "default threads, glibc's malloc defaults"}
     rows = [f"| `posenet-euler train` beside {ld['hogs']} busy processes (`{ld['hog_command']}`, "
             "started and killed by the bench), training-loop seconds | idle | loaded | kept "
             f"(goal ≥ {LOAD_TARGET}) | arriving mid-run: seconds, kept | load idle / loaded |",
