@@ -297,3 +297,15 @@ def test_report_renders_the_ledger_and_the_loss_curves(tmp_path, capsys):
     assert f"wrote {png}" in out and png.stat().st_size > 1000
     assert "| Heads | Euler ZYX | — | — | 1 of 3 seeds (seeds 1, 2 missing) |" in out
     assert (tmp_path / "study" / "table.md").read_text() in out
+
+
+def test_the_settings_line_states_measured_cell_times_and_the_time_left(tmp_path):
+    doc = _doc(tmp_path, {"euler": (0, 1, 2), "quaternion": (0, 1, 2)})
+    for r, wall in zip(doc["records"], (200, 300, 300, 300, 400, 900)):
+        r["wall_s"] = wall
+    doc["meta"]["settings"]["jobs"] = 2
+    left = len(rep.expected_cells(doc["meta"]["settings"])) - 6
+    md = rep.study_md(doc)
+    assert "median 300 s, 200–900 s over the 6 records" in md
+    assert f"; at that median the {left} cells not yet run take ≈ {left * 300 / 2 / 3600:.1f} h, " \
+           "2 at a time." in md

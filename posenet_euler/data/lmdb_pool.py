@@ -6,41 +6,20 @@ holds OpenCV / torch thread pools) that preloads :mod:`posenet_euler.data.lmdb_w
 """
 from __future__ import annotations
 
-import ctypes
 import multiprocessing as mp
 import os
-import signal
 import sys
-import threading
-import time
 
 import cv2
+
+from ..processes import die_with_parent
 
 WRITER = "posenet_euler.data.lmdb_writer"
 
 
-def _die_with_parent() -> None:
-    """Pool workers must not outlive a build killed with SIGKILL. Their parent is the forkserver
-    (which exits when the build dies) or, with spawn, the build itself."""
-    parent = os.getppid()
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGKILL)          # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-    def watch():
-        while True:
-            if os.getppid() != parent:
-                os._exit(1)
-            time.sleep(0.5)
-
-    threading.Thread(target=watch, daemon=True).start()
-
-
 def _worker_init() -> None:
     cv2.setNumThreads(1)
-    _die_with_parent()
+    die_with_parent()
 
 
 def make_pool(workers: int):

@@ -102,10 +102,14 @@ def _cost(doc: dict) -> str:
         return ""
     mid = walls[len(walls) // 2] if len(walls) % 2 else (walls[len(walls) // 2 - 1]
                                                           + walls[len(walls) // 2]) / 2
+    done = {r["key"] for r in doc.get("records", [])}
+    left = sum(1 for c in expected_cells(meta["settings"]) if c.key not in done)
     return (f"; a cell's wall time (training and evaluation, one thread) median {mid:.0f} s, "
             f"{walls[0]:.0f}–{walls[-1]:.0f} s over the {len(walls)} records, at the load of "
             f"the runs that made them (the last ran {jobs} at a time, load "
-            f"{(meta.get('load') or {}).get('start')} → {(meta.get('load') or {}).get('end')})")
+            f"{(meta.get('load') or {}).get('start')} → {(meta.get('load') or {}).get('end')})"
+            + (f"; at that median the {left} cells not yet run take ≈ "
+               f"{left * mid / jobs / 3600:.1f} h, {jobs} at a time" if left else ""))
 
 
 def study_md(doc: dict) -> str:

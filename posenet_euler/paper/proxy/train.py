@@ -18,7 +18,6 @@ README's proxy section), a fresh import of the package, and the memory back afte
 """
 from __future__ import annotations
 
-import multiprocessing
 from pathlib import Path
 
 from google.protobuf import text_format
@@ -118,16 +117,12 @@ def train_cell(cell, cfg: dict) -> dict:
             "run": str(r.folder)}
 
 
-def _child(args):
-    cell, cfg = args
-    return train_cell(cell, cfg)
-
-
 def train_in_process(cell, cfg: dict) -> dict:
-    """:func:`train_cell` in a fresh spawned process (see the module text)."""
-    ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(1, maxtasksperchild=1) as pool:
-        return pool.apply(_child, ((cell, cfg),))
+    """:func:`train_cell` in a fresh spawned process (see the module text) that dies with the
+    study: a ``kill`` (SIGTERM) of the study loses its running cells, nothing else."""
+    from ...processes import run_in_fresh_process
+
+    return run_in_fresh_process(train_cell, cell, cfg)
 
 
 def loss_curves(records: list[dict], out) -> Path | None:
