@@ -32,9 +32,12 @@ def die_with_parent() -> None:
 def run_in_fresh_process(fn, *args):
     """``fn(*args)`` in a freshly spawned interpreter (no torch or OpenMP state of this one, its
     memory returned when it ends) that dies with this process (:func:`die_with_parent`); its
-    result or its exception comes back here."""
+    result or its exception comes back here, and a worker that dies (the OOM killer, a
+    ``kill -9``, an import that fails) raises ``BrokenProcessPool`` instead of waiting forever
+    (``multiprocessing.Pool`` waits forever for a task whose worker died)."""
     import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
 
-    ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(1, maxtasksperchild=1, initializer=die_with_parent) as pool:
-        return pool.apply(fn, args)
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=die_with_parent) as pool:
+        return pool.submit(fn, *args).result()

@@ -66,3 +66,26 @@ def test_the_result_and_the_exception_come_back():
     assert run_in_fresh_process(os.getpid) != os.getpid()
     with pytest.raises(ValueError, match="bad 3"):
         run_in_fresh_process(_boom, 3)
+
+
+def _die():
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def test_a_worker_that_dies_raises_instead_of_hanging():
+    from concurrent.futures.process import BrokenProcessPool
+
+    with pytest.raises(BrokenProcessPool):
+        run_in_fresh_process(_die)
+
+
+def test_a_study_cell_whose_process_dies_is_a_clear_error(monkeypatch):
+    from posenet_euler.errors import SolverError
+    from posenet_euler.paper.proxy import train
+    from posenet_euler.paper.proxy.study import Cell
+
+    import posenet_euler.processes as pr
+    monkeypatch.setattr(pr, "run_in_fresh_process", lambda fn, *a: run_in_fresh_process(_die))
+    with pytest.raises(SolverError, match=r"^proxy-study heads/euler/adam/s0: the cell's process "
+                                          r"died before it finished \(killed, or out of memory\)"):
+        train.train_in_process(Cell("heads", "euler", "adam", 0), {})

@@ -120,9 +120,17 @@ def train_cell(cell, cfg: dict) -> dict:
 def train_in_process(cell, cfg: dict) -> dict:
     """:func:`train_cell` in a fresh spawned process (see the module text) that dies with the
     study: a ``kill`` (SIGTERM) of the study loses its running cells, nothing else."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    from ...errors import SolverError
     from ...processes import run_in_fresh_process
 
-    return run_in_fresh_process(train_cell, cell, cfg)
+    try:
+        return run_in_fresh_process(train_cell, cell, cfg)
+    except BrokenProcessPool:
+        raise SolverError(f"proxy-study {cell.key}: the cell's process died before it finished "
+                          f"(killed, or out of memory); the ledger keeps every cell before it, "
+                          f"and a re-run starts this one again") from None
 
 
 def loss_curves(records: list[dict], out) -> Path | None:
