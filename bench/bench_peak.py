@@ -31,8 +31,16 @@ from posenet_euler.results import load_now  # noqa: E402
 
 def gemm_rates(sizes=(2048, 4096, 6144), reps: int = 2, dtype=torch.float32,
                budget_s: float = 30.0) -> dict:
-    """GFLOP/s of ``a @ b`` per size (best of ``reps``), within ``budget_s``."""
-    out, t_start, rate = {}, time.perf_counter(), None
+    """GFLOP/s of ``a @ b`` per size (best of ``reps``), within ``budget_s``; a size that would
+    overrun it at the rate seen so far (a 512 probe's for the first) is None, not timed."""
+    out, t_start = {}, time.perf_counter()
+    # A 512 probe first, so that the first listed size is skipped too where it would overrun:
+    # on an AMD EPYC without native bf16 (2026-12-21) the part timed out at its 90 s in the
+    # 2048 bf16 GEMMs, which no rate had been seen for, and took the fp32 peak with it.
+    p = torch.randn(512, 512).to(dtype)
+    t0 = time.perf_counter()
+    p @ p
+    rate = 2.0 * 512 ** 3 / max(time.perf_counter() - t0, 1e-9) / 1e9
     for n in sizes:
         # Skip a size whose warm-up + reps would overrun the budget at the rate seen so far (an
         # emulated bf16 GEMM of 6144 runs ~45 s a call).
@@ -79,7 +87,7 @@ def run(sizes=(2048, 4096, 6144), reps: int = 2) -> dict:
     load0 = load_now()
     fp32 = gemm_rates(sizes, reps, torch.float32)
     bf16 = gemm_rates(sizes, reps, torch.bfloat16, budget_s=20.0)
-    best = lambda d: max(v for v in d.values() if v is not None)  # noqa: E731
+    best = lambda d: max((v for v in d.values() if v is not None), default=None)  # noqa: E731
     return {"threads": torch.get_num_threads(), "sizes": list(sizes), "reps": reps,
             "gemm_fp32_gflops": fp32, "gemm_bf16_gflops": bf16,
             "peak_fp32_gflops": best(fp32), "peak_bf16_gflops": best(bf16),
