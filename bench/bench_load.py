@@ -7,7 +7,7 @@ chosen where the command starts) on a synthetic LMDB made here:
 * ``full``: the full PoseNet-Euler GoogLeNet at batch 8 (224 crops) on a 455x256 LMDB.
 
 Each under four policies: ``default`` (the command's own choice, posenet_euler/threads.py and
-posenet_euler/allocator.py), ``omp1`` (OMP_NUM_THREADS=1), ``torch`` (POSENET_EULER_THREADS=torch:
+posenet_euler/malloc.py), ``omp1`` (OMP_NUM_THREADS=1), ``torch`` (POSENET_EULER_THREADS=torch:
 torch's thread defaults, as before issue 26) and ``glibc`` (the default threads with glibc's own
 malloc, POSENET_EULER_MALLOC=system: what the allocator setting is worth), idle, beside two ``yes > /dev/null`` processes that this script starts and
 kills (each bounded by the run's timeout), and (small net) with the two arriving a quarter of the
@@ -38,12 +38,12 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(REPO))
 
-from posenet_euler.allocator import SETTINGS  # noqa: E402
+from posenet_euler.malloc import SETTINGS  # noqa: E402
 from posenet_euler.results import load_now  # noqa: E402
 
 POLICIES = {"default": {}, "omp1": {"OMP_NUM_THREADS": "1"},
             "torch": {"POSENET_EULER_THREADS": "torch"},
-            # the default thread policy with glibc's own malloc (posenet_euler/allocator.py)
+            # the default thread policy with glibc's own malloc (posenet_euler/malloc.py)
             "glibc": {"POSENET_EULER_MALLOC": "system"}}
 LABELS = {"small": "posenet_euler_small, batch 64, 64x64 crops",
           "full": "full PoseNet-Euler GoogLeNet, batch 8, 224 crops"}

@@ -5,14 +5,11 @@ import argparse
 import os
 import sys
 
-from . import allocator, threads
+from . import threads
 
 # Before any command module imports torch: its OpenMP runtime reads the wait policy once, when it
-# loads (PASSIVE: threads with no work sleep; posenet_euler/threads.py has the measurements), and
-# large freed blocks stay with the process (posenet_euler/allocator.py: 23 % less CPU an
-# iteration of the GoogLeNet here).
+# loads (PASSIVE: threads with no work sleep; posenet_euler/threads.py has the measurements).
 threads.prepare_environment()
-allocator.prepare()
 
 from .commands import (baseline, demo, eval, export, lmdb, plot_log, poses,  # noqa: E402
                        predict, proxy_study, real_baselines, run, sweep, synth, table1, table1_proxy, test, time, train)

@@ -205,10 +205,10 @@ def configure(workload: str = "unknown", flag: int | None = None, log_line: bool
         torch.set_num_threads(policy.threads)
     _current = policy
     if log_line:
-        from . import allocator, log
+        from . import log, malloc
         log.info(policy.line())
-        if allocator.line():
-            log.info(allocator.line())
+        if malloc.state():
+            log.info(malloc.state())
     return policy
 
 

@@ -102,7 +102,6 @@ def test_time_prints_operations_and_gflops_per_layer_type(tmp_path):
     assert "Achieved GFLOP/s per layer type (forward / backward):" in out
     assert "GFLOP counted" in out
     assert "Threads: 1 intra-op (--threads; " in out and "OMP wait policy" in out
-    assert "] Memory: " in out          # the allocator's line beside it (test_allocator.py)
 
 
 def test_benchmark_rows_carry_the_operation_counts():
