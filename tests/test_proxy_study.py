@@ -151,6 +151,8 @@ def test_a_missing_seed_is_reported_not_averaged(tmp_path):
     assert "Euler ZYX (Chess, Fire, Heads, Pumpkin, RedKitchen, Stairs)" in md
     assert "6-D (Gram–Schmidt) (7 scenes)" in md
     assert "| Office | adam | Euler ZYX − quaternion | — | 2 of 3 seeds (seed 2 missing) |" in md
+    # the figure draws the two seeds' mean without an interval (hollow), not nothing
+    assert rep.plot(doc, tmp_path / "partial.png").stat().st_size > 1000
 
 
 def test_complete_cells_get_paired_differences(tmp_path):
@@ -203,8 +205,8 @@ def test_answers_count_scenes_with_a_sign_test_and_the_resolved_ones(tmp_path):
     assert rows[0]["paired"] is None and rows[2]["paired"] is not None
     md = rep.answers_md(doc)
     assert ("| adam | Euler ZYX − quaternion | 3 (seed 0 in 2 scenes; seeds 0, 1, 2 in 1 scene) "
-            "| 3/3 (sign test p = 0.250; resolved in 1 of 1 with 3 seeds) | 3/3 (sign test p = "
-            "0.250; resolved in 1 of 1 with 3 seeds) |") in md
+            "| 3/3, Δ +0.20 to +0.20 m (sign test p = 0.250; resolved in 1 of 1 with 3 seeds) | "
+            "3/3, Δ -1.00 to -0.90° (sign test p = 0.250; resolved in 1 of 1 with 3 seeds) |") in md
     empty = _doc(tmp_path / "e", {"quaternion": (0,)}) if (tmp_path / "e").mkdir() is None else 0
     assert rep.answers_md(empty) == "No method has a record beside the quaternion net's yet.\n"
 
@@ -308,4 +310,15 @@ def test_the_settings_line_states_measured_cell_times_and_the_time_left(tmp_path
     md = rep.study_md(doc)
     assert "median 300 s, 200–900 s over the 6 records" in md
     assert f"; at that median the {left} cells not yet run take ≈ {left * 300 / 2 / 3600:.1f} h, " \
-           "2 at a time." in md
+           "2 at a time; cells by CPU: " in md
+
+
+def test_every_record_names_its_cpu_and_the_table_counts_them(tmp_path):
+    from posenet_euler.results import machine
+
+    doc = _doc(tmp_path, {"euler": (0, 1), "quaternion": (0,)})
+    cpu = machine().get("cpu_model")
+    assert {r["cpu_model"] for r in doc["records"]} == {cpu}
+    doc["records"][0].pop("cpu_model")
+    assert f"; cells by CPU: CPU not recorded (1), {cpu} (2)." in rep.study_md(doc) or \
+        f"; cells by CPU: {cpu} (2), CPU not recorded (1)." in rep.study_md(doc)

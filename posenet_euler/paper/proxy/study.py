@@ -213,6 +213,12 @@ def _run(stages, ledger, settings, provenance, trainer, prepare, default_cell_s,
 
     from ...results import write_results
 
+    from ...results import machine
+
+    # A cell's figures are its seed's and its CPU's: the float rounding of another CPU's kernels
+    # (AVX-512 or AVX2) takes the same seed elsewhere (Office, Euler, adagrad-lr0.01, seed 0:
+    # 2.18 m on an Intel Xeon, 2.28 m on an AMD EPYC), so every record names its CPU.
+    cpu = machine().get("cpu_model")
     records = load_ledger(ledger)       # read under the lock: what another study added counts
     all_cells = [c for _, cs in stages for c in cs]
     todo = [c for c in all_cells if c.key not in records]
@@ -255,7 +261,7 @@ def _run(stages, ledger, settings, provenance, trainer, prepare, default_cell_s,
                     cell = running.pop(fut)
                     figures, wall = fut.result()
                     records[cell.key] = {"key": cell.key, **asdict(cell), **figures,
-                                         "wall_s": wall}
+                                         "wall_s": wall, "cpu_model": cpu}
                     cell_s.setdefault(cell.method, []).append(wall)
                     done += 1
                     write_results(ledger, _document(records, settings), provenance)

@@ -112,6 +112,17 @@ def _cost(doc: dict) -> str:
                f"{left * mid / jobs / 3600:.1f} h, {jobs} at a time" if left else ""))
 
 
+def _cpus(doc: dict) -> str:
+    """"; cells by CPU: A (n), B (m)": a cell's figures depend on the CPU's float rounding too
+    (:mod:`.study`), so the table says which CPUs made them."""
+    by: dict = {}
+    for r in doc.get("records", []):
+        by[r.get("cpu_model") or "CPU not recorded"] = by.get(r.get("cpu_model") or
+                                                             "CPU not recorded", 0) + 1
+    return ("; cells by CPU: " + ", ".join(f"{k} ({v})" for k, v in sorted(by.items()))
+            if by else "")
+
+
 def study_md(doc: dict) -> str:
     """The README block: per solver, every cell's mean median errors over seeds with 95 %
     t-intervals (or what is missing), then every method − quaternion difference, paired."""
@@ -120,7 +131,8 @@ def study_md(doc: dict) -> str:
     lines = [f"Settings: {st.get('iterations')} iterations a cell, 1 frame in {st.get('every')} "
              f"of PoseNet's split files, {st.get('study_seeds', 3)} seeds a cell, "
              f"family `{st.get('family')}`; {len(doc.get('records', []))} of "
-             f"{len(expected_cells(st))} cells complete{_cost(doc)}. Mean over seeds of the "
+             f"{len(expected_cells(st))} cells complete{_cost(doc)}{_cpus(doc)}. Mean over "
+             f"seeds of the "
              f"test medians [95 % Student-t interval]; a cell with a seed missing is shown as "
              f"missing, not averaged.", ""]
     for solver in _solvers(doc):
@@ -225,7 +237,11 @@ def answers_md(doc: dict) -> str:
                 tested = [r for r in rows if r["paired"]]
                 res = sum(1 for r in tested if r["paired"][f]["resolved"]
                           and sign * r["paired"][f]["mean_diff"] > 0)
-                cells.append(f"{t['positive']}/{len(rows)} (sign test p = {t['p']:.3f}"
+                vals = [r["mean"][f] for r in rows]
+                unit, nd = (" m", 2) if f == FIGS[0] else ("°", 2)
+                span = (f"Δ {min(vals):+.{nd}f}{unit}" if len(vals) == 1 else
+                        f"Δ {min(vals):+.{nd}f} to {max(vals):+.{nd}f}{unit}")
+                cells.append(f"{t['positive']}/{len(rows)}, {span} (sign test p = {t['p']:.3f}"
                              + (f"; resolved in {res} of {len(tested)} with 3 seeds)" if tested
                                 else "; no scene with 3 seeds)"))
             lines.append(f"| {solver} | {METHODS[method].label} − quaternion | {len(rows)} "
@@ -270,8 +286,9 @@ def table1_md(doc: dict) -> str:
 
 def plot(doc: dict, out) -> Path | None:
     """Per scene, each method − quaternion difference of the median orientation and position
-    (mean over seeds with its paired 95 % interval; complete cells only), one panel per figure
-    and solver; None when no difference is complete."""
+    (mean over seeds with its paired 95 % interval where both cells are complete; a hollow
+    marker, no interval, for the mean over the seeds both have otherwise), one panel per figure
+    and solver; None when there is no difference to draw."""
     from ...plots import new_figure, save_figure
 
     gs = groups(doc)
@@ -283,19 +300,29 @@ def plot(doc: dict, out) -> Path | None:
         for i, f in enumerate(FIGS):
             ax = axes[i][j]
             for k, m in enumerate(methods):
-                xs, ys, lo, hi = [], [], [], []
+                xs, ys, lo, hi, px, py = [], [], [], [], [], []
+                partial = {r["scene"]: r for r in scene_differences(gs, m, solver)}
                 for n, scene in enumerate(SCENES):
                     a, q = gs.get((scene, m, solver)), gs.get((scene, "quaternion", solver))
                     d = difference(a, q) if a and q else None
+                    x = n + 0.12 * (k - len(methods) / 2)
                     if d:
                         t = d[f]
-                        xs.append(n + 0.12 * (k - len(methods) / 2))
+                        xs.append(x)
                         ys.append(t["mean_diff"])
                         lo.append(t["mean_diff"] - t["lo"])
                         hi.append(t["hi"] - t["mean_diff"])
+                    elif scene in partial:      # seeds missing: the mean of those both have
+                        px.append(x)
+                        py.append(partial[scene]["mean"][f])
                 if xs:
-                    ax.errorbar(xs, ys, yerr=[lo, hi], fmt="o", ms=4, capsize=2,
-                                label=METHODS[m].label)
+                    line = ax.errorbar(xs, ys, yerr=[lo, hi], fmt="o", ms=4, capsize=2,
+                                       label=METHODS[m].label)
+                    drawn += 1
+                if px:
+                    color = line[0].get_color() if xs else None
+                    ax.plot(px, py, "o", ms=5, mfc="none", color=color,
+                            label=f"{METHODS[m].label} (seeds missing: no interval)")
                     drawn += 1
             ax.axhline(0, color="k", lw=0.6)
             ax.set_xticks(range(len(SCENES)))
