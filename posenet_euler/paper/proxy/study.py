@@ -30,7 +30,6 @@ from pathlib import Path
 
 from ... import log
 from ...errors import ConfigError, UsageError
-from ...solver.lock import acquire_ledger, release
 
 SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
 LOCK_SCENE = "office"           # the one scene with ZYX gimbal-lock exposure (15.5 % of test)
@@ -197,6 +196,10 @@ def run_study(stages, *, ledger, settings: dict, provenance, trainer, prepare=No
     waiting on its trainer's process). ``stop_after``: at most that many cells this call. The
     ledger is locked for the run (``<ledger>.lock``, :func:`posenet_euler.solver.lock.acquire_ledger`):
     ``make table1-proxy`` and ``make proxy-study`` on one ledger at once is refused, not lost."""
+    # Here, not at the top: `posenet-euler --help` and `predict --onnx` import this module for
+    # the command's choices, and solver/ imports torch, which an ONNX-only machine has not.
+    from ...solver.lock import acquire_ledger, release
+
     check_settings(ledger, settings)
     Path(ledger).parent.mkdir(parents=True, exist_ok=True)
     held = acquire_ledger(ledger)       # one study per ledger: the second would drop cells
