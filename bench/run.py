@@ -12,7 +12,7 @@ iteration ours vs hand-written with the equality check (bench_train.py); deploy 
 and GFLOP/s at batch 64 (``posenet-euler time``'s code); start-up costs;
 LMDB build memory; the data pipeline; the fast paths (bf16 only on a CPU with native bf16, or
 with ``--bf16``); torch.compile only with ``--compile``. Achieved GFLOP/s are divided by the peak
-of the same run (bench/report/'s summary).
+of the same run (bench/report/__init__.py's summary).
 Caffe's figures are a reference measured elsewhere (bench/report/): printed, never divided into.
 
 The machine is described (CPU model, cores, load average before and after each part, and the CPU
@@ -35,7 +35,7 @@ from pathlib import Path
 from report import CAFFE_REFERENCE, GOALS, summary, table
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from posenet_euler.malloc import keep_freed_memory, state as malloc_state  # noqa: E402
+from posenet_euler.malloc import keep_freed_memory  # noqa: E402
 from posenet_euler.results import Provenance, write_results  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
@@ -178,7 +178,7 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="fewer iterations, tiny memory runs")
     p.add_argument("--out", default=str(RESULTS))
     a = p.parse_args(argv)
-    keep_freed_memory()         # what a posenet-euler command does; its parts inherit it
+    malloc = keep_freed_memory()    # what a posenet-euler command does; its parts inherit it
     global _PROVENANCE
     _PROVENANCE = Provenance(["python", "bench/run.py", *(argv if argv is not None else sys.argv[1:])],
                              {k: v for k, v in vars(a).items() if k != "out"},
@@ -192,7 +192,7 @@ def main(argv=None) -> int:
     out = Path(a.out)
     res = {"date": _dt.datetime.now().isoformat(timespec="seconds"), "machine": machine(),
            "caffe_reference": CAFFE_REFERENCE, "goals": GOALS, "budget_s": a.budget,
-           "calibration_start": calibrate(), "allocator": malloc_state()}
+           "calibration_start": calibrate(), "allocator": malloc}
     if res["calibration_start"]["loadavg_1min"] > (os.cpu_count() or 1) + 0.5:
         res["warning"] = ("the machine was busy when the run started (1-min load average "
                           f"{res['calibration_start']['loadavg_1min']} on {os.cpu_count()} CPUs): "

@@ -152,7 +152,7 @@ def choose(cores: int, load: float, env: dict, workload: str = "unknown",
     elif omp:
         threads, source = omp, "OMP_NUM_THREADS"
     elif workload == "small":
-        threads, source = max(1, min(cores, math.floor(cores - load + 0.5))), "default"
+        threads, source = governed_threads(cores, load), "default"
     else:
         threads, source = cores, "default"
     return ThreadPolicy(threads=threads, prefetch=max(1, min(threads, cores)), cores=cores,

@@ -214,9 +214,7 @@ def _run(stages, ledger, settings, provenance, trainer, prepare, default_cell_s,
          jobs) -> dict:
     from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 
-    from ...results import write_results
-
-    from ...results import machine
+    from ...results import machine, write_results
 
     # A cell's figures are its seed's and its CPU's: the float rounding of another CPU's kernels
     # (AVX-512 or AVX2) takes the same seed elsewhere (Office, Euler, adagrad-lr0.01, seed 0:

@@ -10,6 +10,8 @@ initialisation and data order), *resolved* when p < 0.05. :func:`study_md` is th
 """
 from __future__ import annotations
 
+import statistics
+from collections import Counter
 from pathlib import Path
 
 from .stats import paired_t, sign_test, t_interval
@@ -100,8 +102,7 @@ def _cost(doc: dict) -> str:
     walls = sorted(r["wall_s"] for r in doc.get("records", []) if r.get("wall_s"))
     if not walls:
         return ""
-    mid = walls[len(walls) // 2] if len(walls) % 2 else (walls[len(walls) // 2 - 1]
-                                                          + walls[len(walls) // 2]) / 2
+    mid = statistics.median(walls)
     done = {r["key"] for r in doc.get("records", [])}
     left = sum(1 for c in expected_cells(meta["settings"]) if c.key not in done)
     return (f"; a cell's wall time (training and evaluation, one thread) median {mid:.0f} s, "
@@ -115,10 +116,7 @@ def _cost(doc: dict) -> str:
 def _cpus(doc: dict) -> str:
     """"; cells by CPU: A (n), B (m)": a cell's figures depend on the CPU's float rounding too
     (:mod:`.study`), so the table says which CPUs made them."""
-    by: dict = {}
-    for r in doc.get("records", []):
-        by[r.get("cpu_model") or "CPU not recorded"] = by.get(r.get("cpu_model") or
-                                                             "CPU not recorded", 0) + 1
+    by = Counter(r.get("cpu_model") or "CPU not recorded" for r in doc.get("records", []))
     return ("; cells by CPU: " + ", ".join(f"{k} ({v})" for k, v in sorted(by.items()))
             if by else "")
 
@@ -232,15 +230,14 @@ def answers_md(doc: dict) -> str:
             if not rows:
                 continue
             cells = []
-            for f, sign, what in ((FIGS[0], 1, "position"), (FIGS[1], -1, "orientation")):
+            for f, sign, unit in ((FIGS[0], 1, " m"), (FIGS[1], -1, "°")):
                 t = sign_test([sign * r["mean"][f] for r in rows])
                 tested = [r for r in rows if r["paired"]]
                 res = sum(1 for r in tested if r["paired"][f]["resolved"]
                           and sign * r["paired"][f]["mean_diff"] > 0)
                 vals = [r["mean"][f] for r in rows]
-                unit, nd = (" m", 2) if f == FIGS[0] else ("°", 2)
-                span = (f"Δ {min(vals):+.{nd}f}{unit}" if len(vals) == 1 else
-                        f"Δ {min(vals):+.{nd}f} to {max(vals):+.{nd}f}{unit}")
+                span = (f"Δ {min(vals):+.2f}{unit}" if len(vals) == 1 else
+                        f"Δ {min(vals):+.2f} to {max(vals):+.2f}{unit}")
                 cells.append(f"{t['positive']}/{len(rows)}, {span} (sign test p = {t['p']:.3f}"
                              + (f"; resolved in {res} of {len(tested)} with 3 seeds)" if tested
                                 else "; no scene with 3 seeds)"))
