@@ -68,6 +68,48 @@ def test_compiled_equals_reference_bitwise(dtype, mode, mirror, scale):
 
 
 @needs_compiled
+@pytest.mark.parametrize("mode", [kernels.MEAN_IMAGE, kernels.MEAN_VALUES, kernels.MEAN_NONE])
+def test_batch_call_equals_image_by_image(mode):
+    """crop_batch (one compiled call over the images' data pointers) writes the bits of the
+    reference image by image, from read-only LMDB-like buffers, with per-item offsets/mirrors."""
+    rng = np.random.default_rng([9, mode])
+    c, hh, ww, h, w, n = 3, 30, 45, 16, 24, 7
+    images = [np.frombuffer(rng.integers(0, 256, (c, hh, ww), np.uint8).tobytes(),
+                            np.uint8).reshape(c, hh, ww) for _ in range(n)]
+    mean = {kernels.MEAN_IMAGE: rng.uniform(0, 255, (c, hh, ww)).astype(np.float32),
+            kernels.MEAN_VALUES: rng.uniform(0, 255, c).astype(np.float32),
+            kernels.MEAN_NONE: None}[mode]
+    ho, wo = rng.integers(0, hh - h + 1, n), rng.integers(0, ww - w + 1, n)
+    mirror = rng.integers(0, 2, n).astype(bool)
+    got = kernels.aligned_empty((n, c, h, w))
+    want = np.empty((n, c, h, w), np.float32)
+    kernels.crop_batch(got, images, mean, mode, ho, wo, mirror, 0.017)
+    for i in range(n):
+        kernels.crop_into_numpy(want[i], images[i], mean if mode != kernels.MEAN_VALUES
+                                else mean.reshape(-1, 1, 1), mode, int(ho[i]), int(wo[i]),
+                                bool(mirror[i]), np.float32(0.017))
+    np.testing.assert_array_equal(got, want)
+
+
+def test_batch_call_falls_back_image_by_image():
+    """Float pixels, strided (decoded) images, or an output the streaming stores cannot take:
+    crop_batch runs crop_into per image, with the same bits."""
+    rng = np.random.default_rng(10)
+    u8 = rng.integers(0, 256, (3, 12, 20), np.uint8)
+    cases = {"float32 pixels": ([u8.astype(np.float32)] * 2, kernels.aligned_empty((2, 3, 8, 8))),
+             "strided": ([np.ascontiguousarray(u8.transpose(1, 2, 0)).transpose(2, 0, 1)] * 2,
+                         kernels.aligned_empty((2, 3, 8, 8))),
+             "unaligned out": ([u8] * 2, np.empty((2, 3, 8, 12), np.float32))}
+    for what, (images, out) in cases.items():
+        kernels.crop_batch(out, images, None, kernels.MEAN_NONE, [1, 2], [3, 4], [False, True], 2)
+        for i in range(2):
+            want = np.empty(out.shape[1:], np.float32)
+            kernels.crop_into_numpy(want, images[i], None, kernels.MEAN_NONE, (1, 2)[i], (3, 4)[i],
+                                    (False, True)[i], np.float32(2))
+            np.testing.assert_array_equal(out[i], want, err_msg=what)
+
+
+@needs_compiled
 def test_read_only_pixels_gray_and_strided_sources():
     """LMDB pixels are read-only views; decoded images are transposed (strided) views."""
     rng = np.random.default_rng(3)

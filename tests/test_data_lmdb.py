@@ -394,6 +394,24 @@ def test_view_datum_reads_what_protobuf_reads(c, h, w, label, floats, encoded):
         np.testing.assert_array_equal(np.float32(v.float_data), np.float32(list(ref.float_data)))
 
 
+@pytest.mark.parametrize("tail", [
+    b"",                                     # the pose's six tagged floats end the record
+    b"\x38\x01",                              # ... then another field (encoded)
+    b"\x28\x85\x01\x38\x00",                  # ... then 5 bytes that are not a float's tag
+    b"\x35\x00\x00\x80\x3f" + b"\x28\x07",     # one more float, then a field
+])
+def test_view_datum_tagged_floats_then_anything(tail):
+    """The one-unpack path for trailing float_data tags takes only a tail of whole tags."""
+    from posenet_euler.data.lmdb_reader import view_datum
+    d = caffe_pb2.Datum(channels=3, height=2, width=2, data=bytes(range(12)))
+    d.float_data.extend([0.5, -1.25, 3.0, 10.0, -20.0, 30.0])
+    buf = d.SerializeToString() + tail
+    ref = caffe_pb2.Datum.FromString(buf)
+    v = view_datum(buf, "db key 0000000001")
+    assert (v.label, v.encoded) == (ref.label, ref.encoded)
+    np.testing.assert_array_equal(np.float32(v.float_data), np.float32(list(ref.float_data)))
+
+
 @pytest.mark.parametrize("buf", [b"\x08", b"\x08\xff\xff", b"\x22\x05ab", b"\x0f", b"\x35\x00"])
 def test_view_datum_errors_name_where(buf):
     from posenet_euler.data.lmdb_reader import view_datum

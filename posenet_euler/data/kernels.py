@@ -26,6 +26,7 @@ MEAN_NONE, MEAN_VALUES, MEAN_IMAGE = 0, 1, 2
 
 _lock = threading.Lock()
 _compiled = None            # the numba dispatcher, False once it turned out to be unavailable
+_batch = None               # its whole-batch twin (crop_batch), built with it
 _why_not = ""
 _X86 = platform.machine().lower() in ("x86_64", "amd64")
 
@@ -84,6 +85,13 @@ def _build(cache: bool = True):
             return context.get_dummy_value()
         return types.void(), codegen
 
+    @intrinsic
+    def u8_at(typingctx, addr):
+        """The ``uint8*`` at integer address ``addr`` (an image's data pointer)."""
+        def codegen(context, builder, sig, args):
+            return builder.inttoptr(args[0], context.get_value_type(sig.return_type))
+        return types.CPointer(types.uint8)(types.intp), codegen
+
     # The form LLVM vectorises, measured: row slices indexed from 0 (not img[c, y, wo + x]), and
     # no branch inside the row loop (one around a loop, or a helper function per row, ran 2-3x
     # slower), hence one loop nest per mirror setting.  A per-channel mean is a constant row.
@@ -122,12 +130,21 @@ def _build(cache: bool = True):
                         stream8(o, x, scratch)
         sfence()
 
-    return crop_into
+    # One call a batch, not an image: the GIL is released for the whole batch (64 images, about
+    # 3 ms) instead of re-taken after every 46 us image, so a second prefetch thread's Python part
+    # (Datum parsing, crop draws) runs beside it rather than queueing for the lock.
+    @numba.njit(nogil=True, cache=cache, boundscheck=False, fastmath=False)
+    def crop_batch(out, ptrs, c, hh, ww, mean, mode, ho, wo, mirror, scale):  # pragma: no cover
+        for i in range(out.shape[0]):
+            img = numba.carray(u8_at(ptrs[i]), (c, hh, ww))
+            crop_into(out[i], img, mean, mode, ho[i], wo[i], mirror[i], scale)
+
+    return crop_into, crop_batch
 
 
 def compiled():
     """The numba loop, or None (and :func:`unavailable_reason` says why)."""
-    global _compiled, _why_not
+    global _compiled, _batch, _why_not
     if _compiled is None:
         with _lock:
             if _compiled is None:
@@ -136,9 +153,9 @@ def compiled():
                 else:
                     try:
                         try:
-                            _compiled = _build()
+                            _compiled, _batch = _build()
                         except RuntimeError:          # no writable cache folder: compile anyway
-                            _compiled = _build(cache=False)
+                            _compiled, _batch = _build(cache=False)
                     except ImportError as exc:
                         _why_not, _compiled = f"numba is not importable ({exc})", False
                     except Exception as exc:          # a numba/llvmlite that cannot build it
@@ -166,11 +183,39 @@ def crop_into(out: np.ndarray, img: np.ndarray, mean: np.ndarray | None, mode: i
     if fn is None:
         crop_into_numpy(out, img, mean, mode, ho, wo, mirror, scale)
         return
+    fn(out, img, _kernel_mean(mean, mode), int(mode), int(ho), int(wo), bool(mirror), scale)
+
+
+def crop_batch(out: np.ndarray, images, mean: np.ndarray | None, mode: int, ho, wo, mirror,
+               scale, use_compiled: bool = True) -> None:
+    """``out[i]`` (N, C, h, w) ← :func:`crop_into` of ``images[i]`` with ``ho[i]``, ``wo[i]``,
+    ``mirror[i]``: the same bits, in one compiled call when every image is a C-contiguous uint8
+    array of one shape (an LMDB's raw pixels), else image by image. The images' buffers must stay
+    valid for the call (the Data layer holds its LMDB transaction open around it)."""
+    scale = np.float32(scale)
+    batch = _batch if use_compiled and compiled() is not None and can_stream(out) else None
+    first = images[0] if len(images) else None
+    if (batch is None or first is None or first.dtype != np.uint8
+            or any(im.dtype != np.uint8 or im.shape != first.shape or not im.flags.c_contiguous
+                   for im in images)):
+        for i, img in enumerate(images):
+            crop_into(out[i], img, mean, mode, int(ho[i]), int(wo[i]), bool(mirror[i]), scale,
+                      use_compiled)
+        return
+    ptrs = np.array([im.__array_interface__["data"][0] for im in images], np.int64)
+    c, hh, ww = first.shape
+    batch(out, ptrs, c, hh, ww, _kernel_mean(mean, mode), int(mode),
+          np.ascontiguousarray(ho, np.int64), np.ascontiguousarray(wo, np.int64),
+          np.ascontiguousarray(mirror, np.bool_), scale)
+
+
+def _kernel_mean(mean, mode) -> np.ndarray:
+    """The compiled loop's mean argument: always a float32 (C, H, W) or (C, 1, 1) array."""
     if mode == MEAN_VALUES:
-        mean = np.ascontiguousarray(mean, np.float32).reshape(-1, 1, 1)
-    elif mode == MEAN_NONE:
-        mean = _NO_MEAN
-    fn(out, img, mean, int(mode), int(ho), int(wo), bool(mirror), scale)
+        return np.ascontiguousarray(mean, np.float32).reshape(-1, 1, 1)
+    if mode == MEAN_NONE:
+        return _NO_MEAN
+    return mean
 
 
 def can_stream(out: np.ndarray) -> bool:

@@ -10,6 +10,7 @@ not seen by the in-use check.
 """
 from __future__ import annotations
 
+import functools
 import gc
 import os
 import stat
@@ -125,6 +126,15 @@ def _varint(b, i: int, n: int, where) -> tuple[int, int]:
     raise DataError(f"{where}: value is not a Caffe Datum (bad varint)")
 
 
+_F6_TAG = bytes([6 << 3 | 5])        # float_data, one 32-bit value
+
+
+@functools.lru_cache(maxsize=64)
+def _floats_after_tags(k: int) -> struct.Struct:
+    """k little-endian floats, each after a one-byte tag that is skipped."""
+    return struct.Struct("<" + "xf" * k)
+
+
 def view_datum(buf, where: "str | Where") -> DatumView:
     """Parse Datum's wire format without copying ``data`` (the Data layer's hot path: a 455x256
     image is 350 KB that protobuf would copy out of the LMDB map, then numpy would view)."""
@@ -173,6 +183,13 @@ def view_datum(buf, where: "str | Where") -> DatumView:
             if i + 4 > n:
                 raise DataError(f"{where}: value is not a Caffe Datum (truncated)")
             if field == 6:                         # proto2 default: one tag per float
+                k, rest = divmod(n - i + 1, 5)
+                if not rest and b[i - 1:n:5].tobytes() == _F6_TAG * k:
+                    # the record ends in k of them (how Caffe and we write the pose): one
+                    # unpack instead of k trips round this loop (a 455x256 pose Datum: 10.2 -> 4.1 us)
+                    floats.extend(_floats_after_tags(k).unpack_from(b, i - 1))
+                    i = n
+                    continue
                 floats.append(struct.unpack_from("<f", b, i)[0])
             i += 4
         elif wt == 1:

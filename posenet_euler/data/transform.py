@@ -4,7 +4,8 @@ For every item: mirror = mirror && Rand(2); crop offsets Rand(H - crop + 1) / Ra
 TRAIN, (H - crop) / 2 and (W - crop) / 2 (integer division) in TEST; then
 ``out = (pixel - mean) * scale`` in float32, the mean file read at the same (unmirrored) crop offset
 of the full-size mean image, or one mean value per channel. The per-item loop is
-:func:`posenet_euler.data.kernels.crop_into` (one pass, GIL released).
+:func:`posenet_euler.data.kernels.crop_into` (one pass, GIL released), a batch in one call
+(:func:`~posenet_euler.data.kernels.crop_batch`).
 """
 from __future__ import annotations
 
@@ -121,6 +122,6 @@ class DataTransformer:
         if out is None:
             out = np.empty((n,) + self.output_shape(shape), np.float32)
         mir, ho, wo = self.offsets(n, shape, rng)
-        for i, img in enumerate(images):
-            self.transform_into(out[i], img, bool(mir[i]), int(ho[i]), int(wo[i]))
+        mean, mode = self._mean_args()
+        kernels.crop_batch(out, images, mean, mode, ho, wo, mir, self.scale, self.use_compiled)
         return out
