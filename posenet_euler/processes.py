@@ -29,6 +29,14 @@ def die_with_parent() -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
+def importing_main_in_worker() -> bool:
+    """True while this process is a spawn / forkserver worker re-importing the main program
+    (multiprocessing's ``_inheriting`` phase): a script that calls the library at its top level,
+    without ``if __name__ == "__main__":``, is running again inside its own worker."""
+    import multiprocessing
+    return bool(getattr(multiprocessing.current_process(), "_inheriting", False))
+
+
 def run_in_fresh_process(fn, *args):
     """``fn(*args)`` in a freshly spawned interpreter (no torch or OpenMP state of this one, its
     memory returned when it ends) that dies with this process (:func:`die_with_parent`); its

@@ -9,9 +9,11 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import sys
+from concurrent.futures import ProcessPoolExecutor
 
 import cv2
 
+from ..errors import DataError
 from ..processes import die_with_parent
 
 WRITER = "posenet_euler.data.lmdb_writer"
@@ -43,10 +45,29 @@ def make_pool(workers: int):
         ctx.set_forkserver_preload([WRITER])
     else:
         ctx = mp.get_context("spawn")
-    return ctx.Pool(workers, initializer=_worker_init)
+    # concurrent.futures, not multiprocessing.Pool: a worker that dies (a script without a
+    # __main__ guard re-running the build in it, the OOM killer) breaks the pool, and the build
+    # stops with one error; Pool restarted such workers forever (measured: 1,218 tracebacks in
+    # 60 s, no progress).
+    return ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init)
+
+
+def dead_workers_error(exc: BaseException) -> DataError:
+    """The build's error when the pool broke: what most likely did it, and the way out."""
+    main = getattr(sys.modules.get("__main__"), "__file__", None)
+    return DataError(
+        f"LMDB build: the decode worker processes died ({exc}); if {main or 'your program'} "
+        f"calls the build at its top level, put the call under `if __name__ == \"__main__\":` "
+        f"(the workers import the main program), or pass workers=1")
 
 
 def close_pool(pool) -> None:
+    """Stop the workers now (a Ctrl-C mid-build does not wait for their chunks)."""
     if pool is not None:
-        pool.terminate()
-        pool.join()
+        procs = list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.join()
+        pool.shutdown(wait=True)     # its thread and queues (else: "leaked semaphore" warnings)

@@ -22,6 +22,7 @@ import datetime as _dt
 import os
 import shutil
 import time
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +35,7 @@ from ..caffe import caffe_pb2
 from ..pose.conventions import EulerConvention, for_dataset
 from ..errors import ConfigError, DataError
 from ..image_size import check_image_pixels
+from ..processes import importing_main_in_worker
 from ..pose.report import format_report, plot_histograms, pose_report
 from .scene_checks import add_to_reports
 from . import labels as _labels
@@ -41,7 +43,7 @@ from ..files import atomic_write
 from ..folders import clean_stale_folders, is_ours, make_folder, replace_folder, temp_folder
 from .lmdb_check import BUILD_KIND, build_error, refuse_if_in_use, refuse_unless_ours
 from .manifest import DEFAULT_RESIZE, Manifest, parse_resize, read_frames_txt, resize_text
-from .lmdb_pool import close_pool, make_pool
+from .lmdb_pool import close_pool, dead_workers_error, make_pool
 from .progress import Progress
 from .scenes import Frame, Scene, manifest_source, scene_rotations
 
@@ -157,16 +159,19 @@ def _results(tasks, pool, workers: int):
         return
     window = collections.deque()
     it = iter(tasks)
-    for t in it:
-        window.append(pool.apply_async(_process_chunk, (t,)))
-        if len(window) >= 2 * workers + 1:
-            break
-    while window:
-        res = window.popleft().get()
+    try:
         for t in it:
-            window.append(pool.apply_async(_process_chunk, (t,)))
-            break
-        yield res
+            window.append(pool.submit(_process_chunk, t))
+            if len(window) >= 2 * workers + 1:
+                break
+        while window:
+            res = window.popleft().result()
+            for t in it:
+                window.append(pool.submit(_process_chunk, t))
+                break
+            yield res
+    except BrokenProcessPool as exc:
+        raise dead_workers_error(exc) from None
 
 
 def _put_chunk(env, start: int, values: list[bytes]) -> None:
@@ -290,7 +295,8 @@ def build_scene(scene: Scene, out, opts: BuildOptions | None = None, command: st
     ``pose_angles.png`` and ``manifest.json`` of ``opts.layout``. Returns the manifest (a dict).
 
     With ``workers > 1`` the decoding runs in a multiprocessing (forkserver) pool, so a script
-    calling this must do so under ``if __name__ == "__main__":`` (or pass ``workers=1``).
+    calling this must do so under ``if __name__ == "__main__":`` (or pass ``workers=1``); one that
+    does not stops with a :class:`DataError` saying so, its workers refusing to build again.
     """
     opts = (opts or BuildOptions()).check()
     return build_layouts(scene, {opts.layout: out}, opts, command)[opts.layout]
@@ -302,6 +308,11 @@ def build_layouts(scene: Scene, outs: dict, opts: BuildOptions | None = None,
     image is decoded and resized once, the pixels go into every layout's LMDBs, the mean is
     computed once. Each folder is built in its own temporary folder and replaces its target only
     when every one is complete. Returns {layout: manifest dict}."""
+    if importing_main_in_worker():
+        # before anything touches a folder: this is a decode worker running the user's
+        # unguarded script again, and the build that started it is the one to keep
+        raise ConfigError("LMDB build called while a worker process imports the main program: "
+                          "put the call under `if __name__ == \"__main__\":`, or pass workers=1")
     opts = (opts or BuildOptions()).check()
     layouts = [_labels.canonical_layout(k) for k in outs]
     targets = [Path(outs[k]) for k in outs]
