@@ -322,3 +322,29 @@ def test_every_record_names_its_cpu_and_the_table_counts_them(tmp_path):
     doc["records"][0].pop("cpu_model")
     assert f"; cells by CPU: CPU not recorded (1), {cpu} (2)." in rep.study_md(doc) or \
         f"; cells by CPU: {cpu} (2), CPU not recorded (1)." in rep.study_md(doc)
+
+
+def test_learned_weighting_is_also_tested_against_its_own_fixed_weights(tmp_path):
+    """Euler, learned weighting − Euler ZYX (w1 = w2 = 1), paired over seeds: the test of the
+    paper's claim that its loss needs no weighting tuned, beside the − quaternion rows."""
+    class Learned(Fake):
+        def __call__(self, cell):
+            r = super().__call__(cell)
+            if cell.method.endswith("_learned"):       # 0.1 m better, 0.5° + 0.1°·seed worse
+                r["median_position_m"] -= 0.1
+                r["median_orientation_deg"] += 0.5 + 0.1 * cell.seed
+            return r
+    ledger = tmp_path / "results.json"
+    stages = st.plan(scenes=("office",), methods=("euler", "quaternion", "euler_learned"),
+                     solvers=("adam",), seeds=(0, 1, 2))
+    st.run_study(stages, ledger=ledger, settings=SETTINGS, provenance=Provenance([], SETTINGS),
+                 trainer=Learned())
+    doc = read_results(ledger)
+    md = rep.study_md(doc)
+    assert ("| Office | adam | Euler ZYX, learned weighting − Euler ZYX | -0.100 m [-0.100, -0.100]"
+            ", p = 0.000, **resolved** | +0.60° [+0.35, +0.85], p = 0.009, **resolved** |") in md
+    assert "| Office | adam | Euler ZYX, learned weighting − quaternion |" in md
+    ans = rep.answers_md(doc)
+    assert ("| adam | Euler ZYX, learned weighting − Euler ZYX | 1 (seeds 0, 1, 2 in 1 scene) | "
+            "0/1, Δ -0.10 m (sign test p = 1.000; resolved in 0 of 1 with 3 seeds) | "
+            "0/1, Δ +0.60° (sign test p = 1.000; resolved in 0 of 1 with 3 seeds) |") in ans

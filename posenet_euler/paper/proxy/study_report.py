@@ -3,8 +3,9 @@
 Per cell (scene x method x solver): the mean over seeds of the test median position and
 orientation errors with the 95 % Student-t interval (:func:`.stats.t_interval`). A cell
 whose seeds are not all there is reported as such (``2 of 3 seeds: 1 missing``), never averaged.
-Per scene and solver, Euler − quaternion (and YZX − quaternion, and each newer loss − quaternion):
-the paired t-test over seeds (:func:`.stats.paired_t`; seed k of both methods shares its
+Per scene and solver, Euler − quaternion (and YZX − quaternion, each newer loss − quaternion, and
+the learned-weighting Euler net − the fixed-weight one, :data:`AGAINST_OWN`): the paired t-test
+over seeds (:func:`.stats.paired_t`; seed k of both methods shares its
 initialisation and data order), *resolved* when p < 0.05. :func:`study_md` is the README block
 (``tools/docs.py``), :func:`table1_md` the 1-seed Adam subset ``make table1-proxy`` shows.
 """
@@ -49,6 +50,11 @@ def groups(doc: dict) -> dict:
         if c.key in recs:
             g["records"][c.seed] = recs[c.key]
     return out
+
+
+# Besides every method − quaternion: learned weighting against the fixed w1 = w2 = 1 of the same
+# Euler net, the test of the paper's claim that its loss needs no weighting tuned.
+AGAINST_OWN = (("euler_learned", "euler"),)
 
 
 def cell_stats(g: dict) -> dict | None:
@@ -177,25 +183,31 @@ def study_md(doc: dict) -> str:
             lines.append(f"{name} — | {why} |")
         else:
             lines.append(f"{name} {_diff(d[FIGS[0]], ' m', 3)} | {_diff(d[FIGS[1]], '°', 2)} |")
-    # Office's gimbal-lock finding directly: the same net and renders, ZYX against YZX labels
-    for solver in _solvers(doc):
-        z, y = gs.get((LOCK_SCENE, "euler", solver)), gs.get((LOCK_SCENE, "euler_yzx", solver))
-        if not z or not y or not (z["records"] and y["records"]):
+    # Office's gimbal-lock finding directly: the same net and renders, ZYX against YZX labels;
+    # then learned against fixed weighting of the same representation
+    pairs = [(LOCK_SCENE, "euler", "euler_yzx", solver) for solver in _solvers(doc)]
+    pairs += [(scene, a, b, solver) for a, b in AGAINST_OWN for scene in SCENES
+              for solver in _solvers(doc)]
+    for scene, a, b, solver in pairs:
+        ga, gb = gs.get((scene, a, solver)), gs.get((scene, b, solver))
+        if not ga or not gb or not (ga["records"] and gb["records"]):
             continue
-        d = difference(z, y)
-        name = f"| {PAPER_NAMES[LOCK_SCENE]} | {solver} | Euler ZYX − Euler YZX |"
+        d = difference(ga, gb)
+        name = (f"| {PAPER_NAMES[scene]} | {solver} | {METHODS[a].label} − "
+                f"{METHODS[b].label} |")
         lines.append(f"{name} {_diff(d[FIGS[0]], ' m', 3)} | {_diff(d[FIGS[1]], '°', 2)} |"
-                     if d else f"{name} — | {missing_text(z if cell_stats(z) is None else y)} |")
+                     if d else f"{name} — | {missing_text(ga if cell_stats(ga) is None else gb)} |")
     return "\n".join(lines) + "\n"
 
 
-def scene_differences(gs: dict, method: str, solver: str) -> list[dict]:
-    """Per scene where both ``method`` and the quaternion net have records under ``solver``: the
-    seeds both have, the mean over them of method − quaternion per figure, and the paired test
-    where both cells are complete (else None)."""
+def scene_differences(gs: dict, method: str, solver: str, base: str = "quaternion"
+                      ) -> list[dict]:
+    """Per scene where both ``method`` and ``base`` (the quaternion net) have records under
+    ``solver``: the seeds both have, the mean over them of method − base per figure, and the
+    paired test where both cells are complete (else None)."""
     out = []
     for scene in SCENES:
-        a, q = gs.get((scene, method, solver)), gs.get((scene, "quaternion", solver))
+        a, q = gs.get((scene, method, solver)), gs.get((scene, base, solver))
         if not a or not q:
             continue
         seeds = sorted(set(a["records"]) & set(q["records"]))
@@ -217,16 +229,17 @@ def _seed_text(rows) -> str:
 
 def answers_md(doc: dict) -> str:
     """The study's two questions as counts over scenes, from the ledger: per solver and method,
-    in how many scenes the method is worse than the quaternion net in position and better in
-    orientation (mean over the seeds both cells have), the sign test over scenes (scenes as
+    in how many scenes the method is worse than the quaternion net (or, for :data:`AGAINST_OWN`,
+    its own fixed-weight net) in position and better in orientation (mean over the seeds both cells have), the sign test over scenes (scenes as
     the units; :func:`.stats.sign_test`), and how many scenes' paired tests over 3 seeds
     resolve it."""
     gs = groups(doc)
-    lines = ["| solver | method − quaternion | scenes (seeds) | worse in position | "
+    lines = ["| solver | difference | scenes (seeds) | worse in position | "
              "better in orientation |", "|---|---|---|---|---|"]
     for solver in _solvers(doc):
-        for method in (m for m in METHODS if m != "quaternion"):
-            rows = scene_differences(gs, method, solver)
+        for method, base in ([(m, "quaternion") for m in METHODS if m != "quaternion"]
+                             + list(AGAINST_OWN)):
+            rows = scene_differences(gs, method, solver, base)
             if not rows:
                 continue
             cells = []
@@ -241,7 +254,8 @@ def answers_md(doc: dict) -> str:
                 cells.append(f"{t['positive']}/{len(rows)}, {span} (sign test p = {t['p']:.3f}"
                              + (f"; resolved in {res} of {len(tested)} with 3 seeds)" if tested
                                 else "; no scene with 3 seeds)"))
-            lines.append(f"| {solver} | {METHODS[method].label} − quaternion | {len(rows)} "
+            vs = "quaternion" if base == "quaternion" else METHODS[base].label
+            lines.append(f"| {solver} | {METHODS[method].label} − {vs} | {len(rows)} "
                          f"({_seed_text(rows)}) | {cells[0]} | {cells[1]} |")
     if len(lines) == 2:
         return "No method has a record beside the quaternion net's yet.\n"
