@@ -184,6 +184,27 @@ def test_train_random_crop_mirror_mean_scale_reproducible(small):
     assert len(offsets) > 5 and mirrors == {False, True}
 
 
+@pytest.mark.parametrize("mirror,crop,phase", [(True, 224, "TRAIN"), (False, 224, "TRAIN"),
+                                                (True, 0, "TRAIN"), (True, 224, "TEST"),
+                                                (True, 256, "TRAIN"), (False, 0, "TEST")])
+def test_offsets_draw_what_one_call_per_bound_draws(mirror, crop, phase):
+    """The crops and mirrors of a seeded run: one Rand(2), Rand(H - crop + 1), Rand(W - crop + 1)
+    per item in Caffe's order, as earlier versions drew them one call at a time (the published
+    figures' crops), whether the draws are one call or many."""
+    from posenet_euler.caffe import caffe_pb2
+    tr = DataTransformer(caffe_pb2.TransformationParameter(crop_size=crop, mirror=mirror), phase)
+    for b in range(20):
+        mir, ho, wo = tr.offsets(64, (3, 256, 455), np.random.default_rng([7, 0, b]))
+        rng = np.random.default_rng([7, 0, b])
+        for i in range(64):
+            m = bool(rng.integers(2)) if mirror else False
+            if crop and phase == "TRAIN":
+                want = (rng.integers(256 - crop + 1), rng.integers(455 - crop + 1))
+            else:
+                want = ((256 - crop) // 2, (455 - crop) // 2) if crop else (0, 0)
+            assert (bool(mir[i]), int(ho[i]), int(wo[i])) == (m, *want), (b, i)
+
+
 def test_test_phase_centre_crop_integer_division(small):
     root, imgs, _, mean = small
     net = _net(_proto("db", batch=2, tp='crop_size: 7 mean_file: "mean.binaryproto"'), root)
