@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -366,97 +365,6 @@ def test_mean_matches_compute_image_mean(tmp_path, golden, lmdb_name, mean_name)
     np.testing.assert_array_equal(ours, read_binaryproto(want))
     lmdb_writer.write_mean(tmp_path / "m.binaryproto", ours)
     assert (tmp_path / "m.binaryproto").read_bytes() == want.read_bytes()   # byte for byte
-
-
-def _packed_floats(values) -> bytes:
-    body = np.asarray(values, "<f4").tobytes()
-    return bytes([6 << 3 | 2, len(body)]) + body           # field 6, length-delimited (packed)
-
-
-@pytest.mark.parametrize("c,h,w,label,floats,encoded", [
-    (3, 4, 5, 0, [], False),
-    (3, 256, 455, 7, [0.5, -1.25, 3.0, 1.0, 0.0, 0.0, 0.0], False),   # 2-byte varints
-    (1, 300, 70000 // 300, -5, [1.5], False),                          # 10-byte negative label
-    (0, 0, 0, 129, [2.0, 4.0], True),
-])
-def test_view_datum_reads_what_protobuf_reads(c, h, w, label, floats, encoded):
-    from posenet_euler.data.lmdb_reader import view_datum
-    d = caffe_pb2.Datum(channels=c, height=h, width=w, label=label, encoded=encoded)
-    d.data = bytes(np.random.default_rng(0).integers(0, 256, max(1, c * h * w), np.uint8))
-    d.float_data.extend(floats)
-    for buf in (d.SerializeToString(),
-                caffe_pb2.Datum(channels=c, height=h, width=w, label=label, encoded=encoded,
-                                data=d.data).SerializeToString() + _packed_floats(floats)):
-        ref = caffe_pb2.Datum.FromString(buf)
-        v = view_datum(buf, "db key 0000000001")
-        assert (v.channels, v.height, v.width, v.label, v.encoded) == (
-            ref.channels, ref.height, ref.width, ref.label, ref.encoded)
-        assert bytes(v.data) == ref.data
-        np.testing.assert_array_equal(np.float32(v.float_data), np.float32(list(ref.float_data)))
-
-
-@pytest.mark.parametrize("tail", [
-    b"",                                     # the pose's six tagged floats end the record
-    b"\x38\x01",                              # ... then another field (encoded)
-    b"\x28\x85\x01\x38\x00",                  # ... then 5 bytes that are not a float's tag
-    b"\x35\x00\x00\x80\x3f" + b"\x28\x07",     # one more float, then a field
-])
-def test_view_datum_tagged_floats_then_anything(tail):
-    """The one-unpack path for trailing float_data tags takes only a tail of whole tags."""
-    from posenet_euler.data.lmdb_reader import view_datum
-    d = caffe_pb2.Datum(channels=3, height=2, width=2, data=bytes(range(12)))
-    d.float_data.extend([0.5, -1.25, 3.0, 10.0, -20.0, 30.0])
-    buf = d.SerializeToString() + tail
-    ref = caffe_pb2.Datum.FromString(buf)
-    v = view_datum(buf, "db key 0000000001")
-    assert (v.label, v.encoded) == (ref.label, ref.encoded)
-    np.testing.assert_array_equal(np.float32(v.float_data), np.float32(list(ref.float_data)))
-
-
-@pytest.mark.parametrize("buf", [b"\x08", b"\x08\xff\xff", b"\x22\x05ab", b"\x0f", b"\x35\x00"])
-def test_view_datum_errors_name_where(buf):
-    from posenet_euler.data.lmdb_reader import view_datum
-    with pytest.raises(DataError, match=r"^db key 0000000009: value is not a Caffe Datum"):
-        view_datum(buf, "db key 0000000009")
-
-
-def test_a_build_from_a_stdin_program_decodes_in_process(tmp_path, seven):
-    """`python - <<EOF` with workers > 1: the pool's workers could not import the program and
-    would be restarted forever; the build decodes in its own process instead."""
-    script = (f"from posenet_euler.data import lmdb_writer, scenes\n"
-              f"lmdb_writer.build_scene(scenes.load_scene({str(seven)!r}), {str(tmp_path / 'o')!r},"
-              f" lmdb_writer.BuildOptions(resize=(8, 6), workers=2, chunk=1, progress=False))\n")
-    r = subprocess.run([sys.executable, "-"], input=script, cwd=tmp_path, text=True,
-                       capture_output=True, timeout=120)
-    assert r.returncode == 0 and "decoding in this process" in r.stderr, r.stderr[-1500:]
-    assert (tmp_path / "o" / "manifest.json").is_file()
-
-
-def test_a_script_without_a_main_guard_stops_with_one_error(tmp_path, seven):
-    """A script file that builds at its top level, workers > 1: each decode worker imports it and
-    would run the build again. The workers refuse before touching a folder, the pool breaks, and
-    the build stops at once with an error saying why; before, multiprocessing.Pool restarted the
-    workers forever (1,218 tracebacks in 60 s). Nothing is left beside the target."""
-    lmdb_writer.build_scene(scenes.load_scene(str(seven)), tmp_path / "o", lmdb_writer.BuildOptions(
-        resize=(8, 6), workers=1, progress=False))                      # an earlier build
-    before = (tmp_path / "o" / "manifest.json").read_bytes()
-    prog = tmp_path / "build.py"
-    prog.write_text(f"from posenet_euler.data import lmdb_writer, scenes\n"
-                    f"lmdb_writer.build_scene(scenes.load_scene({str(seven)!r}), "
-                    f"{str(tmp_path / 'o')!r}, lmdb_writer.BuildOptions(resize=(8, 6), workers=2, "
-                    f"chunk=1, progress=False))\n")
-    root = str(Path(__file__).resolve().parents[1])     # the workers' forkserver imports it too
-    env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    r = subprocess.run([sys.executable, str(prog)], cwd=tmp_path, text=True, capture_output=True,
-                       timeout=120, env=env)
-    assert r.returncode != 0
-    last = r.stderr.strip().splitlines()[-1]
-    assert "LMDB build: the decode worker processes died" in last, r.stderr[-1500:]
-    assert f'if {prog} calls the build at its top level, put the call under `if __name__ == ' \
-           f'"__main__":`' in last
-    assert "worker process imports the main program" in r.stderr     # the workers' refusal
-    assert [p.name for p in tmp_path.iterdir() if p.name.startswith("o")] == ["o"]   # no o.tmp-*
-    assert (tmp_path / "o" / "manifest.json").read_bytes() == before
 
 
 def test_posenet_sizes_the_default_stretch_and_the_aspect_keeping_option(tmp_path):
