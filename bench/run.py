@@ -156,6 +156,14 @@ def write(results: dict, path: Path) -> None:
     write_results(path, results, _PROVENANCE)
 
 
+def infer_cmd(quick: bool, bf16: bool) -> list[str]:
+    """The latency part's command: bf16 variants only where the CPU multiplies bf16 (as the fast
+    paths): emulated, they overran the part's then 150 s on this AMD EPYC in both runs of
+    2026-12-21; fp32 and channels_last alone took 165 s beside a proxy study's two cells."""
+    return ([str(HERE / "bench_infer.py")] + (["--frames", "10", "--warmup", "2"] if quick else [])
+            + ([] if bf16 else ["--variants", "fp32,channels_last"]))
+
+
 def native_bf16(flags: list[str]) -> bool:
     """Whether this CPU multiplies bf16 in hardware (AVX512-BF16 or AMX); without, torch emulates
     it (a bf16 GEMM ran at 10 GFLOP/s against fp32's 50 on an AVX-512 Xeon without them)."""
@@ -237,8 +245,8 @@ def main(argv=None) -> int:
             jf = Path(tmp) / "load.json"
             step("load", [str(HERE / "bench_load.py"), "--json", str(jf)]
                  + (["--small-iters", "10", "--full-iters", "2"] if a.quick else []), 600, 150, jf)
-    step("infer", [str(HERE / "bench_infer.py")] + (["--frames", "10", "--warmup", "2"]
-                                                     if a.quick else []), 150, 200)
+    bf16 = a.bf16 or native_bf16(res["machine"]["cpu_flags"])
+    step("infer", infer_cmd(a.quick, bf16), 240, 200)
     # ONNX export per shipped deploy net: cost, onnxruntime vs Net difference, batch-1 latency.
     step("onnx", [str(HERE / "bench_onnx.py")] + (["--frames", "6", "--warmup", "1"]
                                                    if a.quick else []), 240, 170)
@@ -258,7 +266,7 @@ def main(argv=None) -> int:
                 args += ["--images", "64", "--iters", "5"]
             step("data", args, 150, 60, jf)
     variants = ["channels_last", "channels_last_torch_lrn"]
-    if a.bf16 or native_bf16(res["machine"]["cpu_flags"]):
+    if bf16:
         variants += ["bf16", "channels_last_bf16", "channels_last_bf16_torch_lrn"]
     else:
         res["bf16_skipped"] = ("this CPU has no native bf16 (avx512_bf16 / amx_bf16 absent: torch "

@@ -151,6 +151,7 @@ def test_a_missing_seed_is_reported_not_averaged(tmp_path):
     assert "Euler ZYX (Chess, Fire, Heads, Pumpkin, RedKitchen, Stairs)" in md
     assert "6-D (Gram–Schmidt) (7 scenes)" in md
     assert "| Office | adam | Euler ZYX − quaternion | — | 2 of 3 seeds (seed 2 missing) |" in md
+    assert "| Office | adam | 6-D (Gram–Schmidt) − quaternion |" not in md   # not run: no row
     # the figure draws the two seeds' mean without an interval (hollow), not nothing
     assert rep.plot(doc, tmp_path / "partial.png").stat().st_size > 1000
 

@@ -174,7 +174,7 @@ def study_md(doc: dict) -> str:
         if method == "quaternion":
             continue
         q = gs.get((scene, "quaternion", solver))
-        if q is None or not (g["records"] or q["records"]):
+        if q is None or not g["records"]:       # a method not yet run: the line above says so
             continue
         d = difference(g, q)
         name = f"| {PAPER_NAMES[scene]} | {solver} | {METHODS[method].label} − quaternion |"
