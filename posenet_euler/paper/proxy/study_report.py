@@ -343,7 +343,11 @@ def plot(doc: dict, out) -> Path | None:
                           f"vs quaternion")
             ax.set_title(f"{solver}: mean over seeds, paired 95 % interval", fontsize=9)
             if ax.get_legend_handles_labels()[0]:
-                ax.legend(fontsize=7)
+                # headroom for the legend, so that no marker is drawn under it
+                n = len(ax.get_legend_handles_labels()[0])
+                lo, hi = ax.get_ylim()
+                ax.set_ylim(lo, hi + (0.12 * ((n + 1) // 2) + 0.05) * (hi - lo))
+                ax.legend(fontsize=7, loc="upper center", ncol=2)
     if not drawn:
         return None
     return save_figure(fig, out)
