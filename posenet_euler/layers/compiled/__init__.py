@@ -11,8 +11,9 @@ six passes over a 147 MiB blob and kept two blob-sized tensors for backward. Her
   when strictly greater, so ties take the first, and NaN never wins). Each plane is copied into
   a scratch plane padded with -FLT_MAX and split into stride phases, so that one window
   element of every output lies at one fixed offset: the inner loop is long, contiguous and
-  branch-free, and LLVM vectorises it. The winner's offset inside its window is kept as one
-  byte (int32 beyond 255 window elements). Backward adds each top diff to its winner so that
+  branch-free, and LLVM vectorises it, as long as the winner's offset rides in a scratch of the
+  values' own width (a byte select in that loop kept it scalar: 4.2x the CPU time on an AMD
+  EPYC). The offset is then stored as one byte (int32 beyond 255 window elements). Backward adds each top diff to its winner so that
   every bottom element receives its diffs in Caffe's order: the sums are Caffe's.
 * LRN keeps Caffe's running sum over channels of ``alpha / size * x^2`` (head added, tail
   subtracted), ``y = x * scale^-beta``, and backward's running sum of ``dy * y / scale``; only

@@ -60,6 +60,17 @@ def join_phases(xs, row, r, wh, sw):
 
 
 @jit
+def _scan(src, ys, ms, off, nq):
+    """One window element of every output: a strictly greater value wins (ties keep the first,
+    NaN never wins), and its offset goes with it."""
+    for q in range(nq):
+        v = src[q]
+        gt = v > ys[q]
+        ys[q] = v if gt else ys[q]
+        ms[q] = off if gt else ms[q]
+
+
+@jit
 def max_pool_fwd(x, y, m, kh, kw, sh, sw, ph, pw, neg, none, p0, p1):
     """Planes p0..p1 of x (P, H, W) -> y (P, OH, OW) and the winners m (P, nq): Caffe's MAX.
 
@@ -74,6 +85,7 @@ def max_pool_fwd(x, y, m, kh, kw, sh, sw, ph, pw, neg, none, p0, p1):
     wh, hp, nq = pool_geometry(oh_n, ow_n, kh, kw, sh, sw)
     xs = np.empty((sw, hp * wh + kw), x.dtype)
     ys = np.empty(nq, y.dtype)
+    ms = np.empty(nq, y.dtype)          # the winners as floats: see the scan below
     row = np.full(sw * wh, neg, x.dtype)
     hin = min(hgt, hp - ph)
     win = min(wid, sw * wh - pw)
@@ -90,18 +102,18 @@ def max_pool_fwd(x, y, m, kh, kw, sh, sw, ph, pw, neg, none, p0, p1):
                     row[pw + w] = x[p, h, w]
                 split_phases(row, xs, (h + ph) * wh, wh, sw)
         ys[:] = neg
-        mp = m[p]
-        mp[:] = none
+        ms[:] = none
+        # The winner's offset is kept in a float scratch of the values' width, and only then
+        # narrowed to m's byte (or int32): with the byte select in this loop LLVM kept it scalar
+        # (vmovss / vucomiss, 4.6 ns a window element on the AMD EPYC of 2026-12-21).
         for i in range(kh):
             for j in range(kw):
-                off = i * kw + j
+                off = ms.dtype.type(i * kw + j)
                 src = xs[j % sw, i * wh + j // sw:]
-                for q in range(nq):
-                    v = src[q]
-                    cur = ys[q]
-                    gt = v > cur
-                    ys[q] = v if gt else cur
-                    mp[q] = off if gt else mp[q]
+                _scan(src, ys, ms, off, nq)
+        mp = m[p]
+        for q in range(nq):
+            mp[q] = ms[q]
         for oh in range(oh_n):
             r = oh * sh * wh
             for ow in range(ow_n):
