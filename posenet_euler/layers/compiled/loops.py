@@ -71,6 +71,14 @@ def _scan(src, ys, ms, off, nq):
 
 
 @jit
+def _scatter(dst, gq, mf, off, nq):
+    """One window element of every output: its top diff is added where it was the winner."""
+    for q in range(nq):
+        d = dst[q]
+        dst[q] = d + gq[q] if mf[q] == off else d
+
+
+@jit
 def max_pool_fwd(x, y, m, kh, kw, sh, sw, ph, pw, neg, none, p0, p1):
     """Planes p0..p1 of x (P, H, W) -> y (P, OH, OW) and the winners m (P, nq): Caffe's MAX.
 
@@ -130,6 +138,7 @@ def max_pool_bwd(gy, m, gx, kh, kw, sh, sw, ph, pw, none, p0, p1):
     wh, hp, nq = pool_geometry(oh_n, ow_n, kh, kw, sh, sw)
     gs = np.empty((sw, hp * wh + kw), gx.dtype)
     gq = np.zeros(nq, gy.dtype)
+    mf = np.empty(nq, gx.dtype)         # the winners widened, as in max_pool_fwd
     row = np.empty(sw * wh, gx.dtype)
     hin = min(hgt, hp - ph)
     win = min(wid, sw * wh - pw)
@@ -140,13 +149,13 @@ def max_pool_bwd(gy, m, gx, kh, kw, sh, sw, ph, pw, none, p0, p1):
             for ow in range(ow_n):
                 gq[r + ow] = gy[p, oh, ow]
         mp = m[p]
+        for q in range(nq):
+            mf[q] = mp[q]
         for i in range(kh - 1, -1, -1):
             for j in range(kw - 1, -1, -1):
-                off = i * kw + j
+                off = mf.dtype.type(i * kw + j)
                 dst = gs[j % sw, i * wh + j // sw:]
-                for q in range(nq):
-                    d = dst[q]
-                    dst[q] = d + gq[q] if mp[q] == off else d
+                _scatter(dst, gq, mf, off, nq)
         if sw == 1:
             for h in range(hin):
                 r = (h + ph) * wh + pw
