@@ -24,6 +24,11 @@ def _worker_init() -> None:
     die_with_parent()
 
 
+def _main_program() -> str | None:
+    """The file of the main program, which spawned / forkserver workers import (None: none)."""
+    return getattr(sys.modules.get("__main__"), "__file__", None)
+
+
 def make_pool(workers: int):
     """A process pool for decode/resize, or None for ``workers <= 1`` (work in this process).
 
@@ -32,7 +37,7 @@ def make_pool(workers: int):
     """
     if workers <= 1:
         return None
-    main = getattr(sys.modules.get("__main__"), "__file__", None)
+    main = _main_program()
     if main is not None and not os.path.isfile(main):
         # A program read from stdin (`python - <<EOF`): every worker would fail to re-import it
         # and the pool would restart them forever (seen: 100k lines of tracebacks, no progress).
@@ -54,7 +59,7 @@ def make_pool(workers: int):
 
 def dead_workers_error(exc: BaseException) -> DataError:
     """The build's error when the pool broke: what most likely did it, and the way out."""
-    main = getattr(sys.modules.get("__main__"), "__file__", None)
+    main = _main_program()
     return DataError(
         f"LMDB build: the decode worker processes died ({exc}); if {main or 'your program'} "
         f"calls the build at its top level, put the call under `if __name__ == \"__main__\":` "
